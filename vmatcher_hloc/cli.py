@@ -12,6 +12,8 @@ import importlib
 import logging
 import sys
 
+from .errors import VMatcherError
+
 #: rooms that contribute sub-commands, imported lazily so one broken optional room cannot break the CLI
 ROOMS = (
     "vmatcher_hloc.api",
@@ -21,10 +23,6 @@ ROOMS = (
     "vmatcher_hloc.matching",
     "vmatcher_hloc.train",
 )
-
-
-class UserError(Exception):
-    """An error caused by the input (file, image, checkpoint, option); reported in one line."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="[%(asctime)s %(name)s %(levelname)s] %(message)s", datefmt="%H:%M:%S")
     try:
         return int(args.func(args) or 0)
-    except (UserError, FileNotFoundError, ValueError) as err:
+    except (VMatcherError, FileNotFoundError, ValueError) as err:
         if args.verbose:
             raise
         print(f"vmatcher-hloc {args.command}: error: {err}", file=sys.stderr)
