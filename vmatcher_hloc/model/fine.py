@@ -1,0 +1,147 @@
+"""Fine stage (spec §5.10, §5.11; identical to ELoFTR): FPN-style fine features, window extraction and
+two-stage refinement (pixel-level dual softmax, then a 3x3 soft-argmax on image 1 only)."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..config import FineMatchingConfig
+from .common import GridSize, map_pair, tokens_to_map
+
+
+def conv1x1(cin: int, cout: int) -> nn.Conv2d:
+    return nn.Conv2d(cin, cout, 1, bias=False)
+
+
+def conv3x3(cin: int, cout: int) -> nn.Conv2d:
+    return nn.Conv2d(cin, cout, 3, padding=1, bias=False)
+
+
+def _up2(x: torch.Tensor) -> torch.Tensor:
+    return F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+
+
+def gather_windows(feature_map: torch.Tensor, b_ids: torch.Tensor, cell_ids: torch.Tensor, grid_w: int,
+                   size: int, stride: int, pad: int) -> torch.Tensor:
+    """Windows of ``size`` x ``size`` pixels at the given coarse cells -> (M, size*size, C), row-major.
+
+    Equal to ``F.unfold(kernel=size, stride, padding=pad)`` followed by indexing, without unfolding
+    every cell of the map.
+    """
+    if pad:
+        feature_map = F.pad(feature_map, (pad, pad, pad, pad))
+    rows = torch.div(cell_ids, grid_w, rounding_mode="floor") * stride
+    cols = (cell_ids % grid_w) * stride
+    offsets = torch.arange(size, device=feature_map.device)
+    r = (rows[:, None] + offsets)[:, :, None]
+    c = (cols[:, None] + offsets)[:, None, :]
+    windows = feature_map.permute(0, 2, 3, 1)[b_ids[:, None, None], r, c]  # (M, size, size, C)
+    return windows.reshape(len(cell_ids), size * size, -1)
+
+
+class FinePreprocess(nn.Module):
+    """Fuses coarse (1/8), 1/4 and 1/2 backbone maps into a full-resolution 64-channel map per image."""
+
+    def __init__(self, block_dims: tuple[int, int, int] = (64, 128, 256), window: int = 8):
+        super().__init__()
+        d1, d2, d3 = block_dims
+        self.window = window
+        self.layer3_outconv = conv1x1(d3, d3)
+        self.layer2_outconv = conv1x1(d2, d3)
+        self.layer2_outconv2 = nn.Sequential(conv3x3(d3, d3), nn.BatchNorm2d(d3), nn.LeakyReLU(), conv3x3(d3, d2))
+        self.layer1_outconv = conv1x1(d1, d2)
+        self.layer1_outconv2 = nn.Sequential(conv3x3(d2, d2), nn.BatchNorm2d(d2), nn.LeakyReLU(), conv3x3(d2, d1))
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+
+    def fine_map(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor) -> torch.Tensor:
+        c = _up2(self.layer3_outconv(feat_c))
+        x2 = _up2(self.layer2_outconv2(self.layer2_outconv(feats_x2) + c))
+        return _up2(self.layer1_outconv2(self.layer1_outconv(feats_x1) + x2))
+
+    def forward(self, feat_c0: torch.Tensor, feat_c1: torch.Tensor, feats_x2: tuple, feats_x1: tuple,
+                hw0_c: GridSize, hw1_c: GridSize, b_ids: torch.Tensor, i_ids: torch.Tensor,
+                j_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Coarse tokens (already /16) + backbone taps -> windows (M, 64, C) and (M, 100, C)."""
+        w = self.window
+        channels = self.layer1_outconv2[-1].out_channels
+        if len(b_ids) == 0:
+            empty = feat_c0.new_empty(0, w * w, channels)
+            return empty, empty.clone()
+        fine0, fine1 = map_pair(self.fine_map, (tokens_to_map(feat_c0, hw0_c), feats_x2[0], feats_x1[0]),
+                                (tokens_to_map(feat_c1, hw1_c), feats_x2[1], feats_x1[1]))
+        stride = fine0.shape[2] // hw0_c[0]
+        win0 = gather_windows(fine0, b_ids, i_ids, hw0_c[1], w, stride, pad=0)
+        win1 = gather_windows(fine1, b_ids, j_ids, hw1_c[1], w + 2, stride, pad=1)
+        return win0, win1
+
+
+def _pixel_offsets(window: int, device: torch.device) -> torch.Tensor:
+    """(window*window, 2): pixel k -> (k % W - W//2 + 0.5, k // W - W//2 + 0.5), ELoFTR's grid."""
+    k = torch.arange(window * window, device=device)
+    return torch.stack([k % window, torch.div(k, window, rounding_mode="floor")], 1).float() - window // 2 + 0.5
+
+
+class FineMatching(nn.Module):
+    """No parameters. Stage 1 picks a pixel pair in the windows; stage 2 refines image 1 sub-pixel."""
+
+    def __init__(self, cfg: FineMatchingConfig):
+        super().__init__()
+        self.cfg = cfg
+
+    def similarities(self, win0: torch.Tensor, win1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> conf_matrix_f (M, WW, WW): dual softmax cropped to image 1's central window, and
+        sim_matrix_ff (M, WW, (W+2)^2): the last ``slicedim`` channels' similarity for stage 2."""
+        m, ww, c = win0.shape
+        w, d = self.cfg.fine_window_size, self.cfg.local_regress_slicedim
+        f0, f1 = win0[..., :-d] / c ** 0.5, win1[..., :-d] / c ** 0.5  # divided by sqrt(C), not sqrt(C - d) (quirk)
+        sim_f = torch.einsum("mlc,mrc->mlr", f0, f1).float()
+        sim_ff = torch.einsum("mlc,mrc->mlr", win0[..., -d:], win1[..., -d:] / d ** 0.5).float()
+        conf_f = sim_f.softmax(1) * sim_f.softmax(2)
+        conf_f = conf_f.reshape(m, ww, w + 2, w + 2)[..., 1:-1, 1:-1].reshape(m, ww, ww)
+        return conf_f, sim_ff
+
+    def local_expectation(self, sim_ff: torch.Tensor, idx_l: torch.Tensor, idx_r: torch.Tensor) -> torch.Tensor:
+        """Stage 2: soft-argmax over the 3x3 neighbourhood -> normalised (x, y) offsets in [-1, 1], (M, 2).
+
+        ``idx_r`` indexes image 1's central 8x8 crop, but is used on the padded 10x10 grid without the +1
+        shift, so the 3x3 window sits one pixel up-left and index -1 wraps to 9 (replicated quirk).
+        """
+        m = sim_ff.shape[0]
+        w = self.cfg.fine_window_size
+        if m == 0:
+            return sim_ff.new_zeros(0, 2)
+        delta = torch.arange(-1, 2, device=sim_ff.device)
+        rows = torch.div(idx_r, w, rounding_mode="floor")[:, None, None] + delta[None, :, None]
+        cols = (idx_r % w)[:, None, None] + delta[None, None, :]
+        grid = sim_ff.reshape(m, w * w, w + 2, w + 2)
+        m_ids = torch.arange(m, device=sim_ff.device)[:, None, None]
+        local = grid[m_ids, idx_l[:, None, None], rows, cols].reshape(m, 9)
+        heat = (local / self.cfg.local_regress_temperature).softmax(-1).reshape(m, 3, 3)
+        d = delta.to(heat.dtype)
+        return torch.stack([(heat.sum(1) * d).sum(-1), (heat.sum(2) * d).sum(-1)], dim=1)
+
+    def forward(self, win0: torch.Tensor, win1: torch.Tensor, mkpts0_c: torch.Tensor, mkpts1_c: torch.Tensor,
+                scale0: torch.Tensor | float = 1.0, scale1: torch.Tensor | float = 1.0) -> dict[str, torch.Tensor]:
+        """Windows + coarse keypoints -> stage-1 keypoints (``mkpts*_c``, overwritten as upstream) and
+        final ``mkpts0_f`` / ``mkpts1_f``. ``scale*``: float or per-match (M, 2) factors."""
+        m, ww, _ = win0.shape
+        w = self.cfg.fine_window_size
+        if m == 0:
+            empty = win0.new_zeros(0, 1, dtype=torch.long)
+            return {"mkpts0_c": mkpts0_c, "mkpts1_c": mkpts1_c, "mkpts0_f": mkpts0_c, "mkpts1_f": mkpts1_c,
+                    "idx_l": empty, "idx_r": empty.clone(),
+                    "conf_matrix_f": win0.new_zeros(0, ww, ww), "sim_matrix_ff": win0.new_zeros(0, ww, (w + 2) ** 2)}
+        conf_f, sim_ff = self.similarities(win0, win1)
+        idx = conf_f.reshape(m, -1).argmax(dim=-1)
+        idx_l, idx_r = torch.div(idx, ww, rounding_mode="floor"), idx % ww
+        offsets = _pixel_offsets(w, win0.device)
+        stage1_0 = mkpts0_c + offsets[idx_l] * scale0
+        stage1_1 = mkpts1_c + offsets[idx_r] * scale1
+        expectation = self.local_expectation(sim_ff, idx_l, idx_r)
+        mkpts1_f = stage1_1 + expectation * (3 // 2) * scale1
+        return {"mkpts0_c": stage1_0, "mkpts1_c": stage1_1, "mkpts0_f": stage1_0, "mkpts1_f": mkpts1_f,
+                "idx_l": idx_l[:, None], "idx_r": idx_r[:, None], "conf_matrix_f": conf_f, "sim_matrix_ff": sim_ff}

@@ -1,0 +1,75 @@
+"""MambaVision mixer (spec §5.4, §5.5): selective scan on one half of the channels, concat with the other.
+
+The same module serves ``mamba_v`` (row-major tokens) and ``mamba_v_s`` (the Block hands it column-major
+tokens). ``bidirectional=True`` adds a second scan over the reversed sequence with its own ``*_b`` weights.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..config import MambaConfig
+from .common import GridSize, map_pair
+from .scan import selective_scan
+
+
+class MambaVisionMixer(nn.Module):
+    def __init__(self, cfg: MambaConfig):
+        super().__init__()
+        self.cfg = cfg
+        half, n, rank = cfg.d_inner // 2, cfg.d_state, cfg.dt_rank
+        self.in_proj = nn.Linear(cfg.d_model, cfg.d_inner, bias=False)
+        self.out_proj = nn.Linear(cfg.d_inner, cfg.d_model, bias=False)
+        directions = ("", "_b") if cfg.bidirectional else ("",)
+        for suffix in directions:
+            self.register_parameter(f"A_log{suffix}", nn.Parameter(
+                torch.log(torch.arange(1, n + 1, dtype=torch.float32)).repeat(half, 1)))
+            self.register_parameter(f"D{suffix}", nn.Parameter(torch.ones(half)))
+            self.add_module(f"x_proj{suffix}", nn.Linear(half, rank + 2 * n, bias=False))
+            self.add_module(f"dt_proj{suffix}", self._init_dt_proj(rank, half))
+            # upstream builds the convs with bias=conv_bias // 2 == 0: no conv bias (quirk)
+            for branch in ("x", "z"):
+                self.add_module(f"conv1d_{branch}{suffix}", nn.Conv1d(
+                    half, half, cfg.d_conv, padding=cfg.d_conv // 2, groups=half, bias=False))
+        self.directions = directions
+
+    def _init_dt_proj(self, rank: int, width: int) -> nn.Linear:
+        cfg = self.cfg
+        proj = nn.Linear(rank, width, bias=True)
+        nn.init.uniform_(proj.weight, -rank ** -0.5, rank ** -0.5)
+        dt = torch.exp(torch.rand(width) * (math.log(cfg.dt_max) - math.log(cfg.dt_min)) + math.log(cfg.dt_min))
+        dt = dt.clamp(min=cfg.dt_init_floor)
+        with torch.no_grad():
+            proj.bias.copy_(dt + torch.log(-torch.expm1(-dt)))  # inverse softplus
+        return proj
+
+    def _branch(self, xz: torch.Tensor, suffix: str) -> torch.Tensor:
+        """One scan direction on (B, d_inner, L) channel-first activations -> (B, d_inner, L)."""
+        x, z = xz.chunk(2, dim=1)  # x = channels 0..127, z = 128..255
+        conv_x, conv_z = getattr(self, f"conv1d_x{suffix}"), getattr(self, f"conv1d_z{suffix}")
+        x, z = F.silu(conv_x(x)), F.silu(conv_z(z))
+        x_proj, dt_proj = getattr(self, f"x_proj{suffix}"), getattr(self, f"dt_proj{suffix}")
+        n, rank = self.cfg.d_state, self.cfg.dt_rank
+        dt_low, B, C = x_proj(x.transpose(1, 2)).split([rank, n, n], dim=-1)
+        dt = dt_proj(dt_low)  # includes the bias; the scan adds it again as delta_bias (quirk)
+        A = -torch.exp(getattr(self, f"A_log{suffix}").float())
+        y = selective_scan(x, dt.transpose(1, 2), A, B.transpose(1, 2), C.transpose(1, 2),
+                           getattr(self, f"D{suffix}").float(), delta_bias=dt_proj.bias.float(),
+                           delta_softplus=True)
+        return torch.cat([y, z], dim=1)  # concat, not gate, of the SiLU(conv(z)) branch (MambaVision)
+
+    def forward_single(self, u: torch.Tensor) -> torch.Tensor:
+        xz = self.in_proj(u).transpose(1, 2)
+        y = self._branch(xz, "")
+        if self.cfg.bidirectional:
+            y = y + self._branch(xz.flip(-1), "_b").flip(-1)
+            if self.cfg.divide_output:
+                y = y / 2
+        return self.out_proj(y.transpose(1, 2))
+
+    def forward(self, x0: torch.Tensor, x1: torch.Tensor, hw0: GridSize, hw1: GridSize):
+        return map_pair(self.forward_single, x0, x1)

@@ -1,0 +1,108 @@
+"""VMatcher: VGG backbone -> hybrid Mamba/attention stack on 1/8 tokens -> coarse matching -> fine refinement.
+
+Parameter names equal the official state_dict (spec Appendix A), so official checkpoints load with
+``strict=True``. ``forward`` returns the reference output keys of spec §5.12.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ..config import VMatcherConfig
+from .backbone import VGGBackbone
+from .blocks import RMSNorm, build_blocks, run_blocks
+from .coarse import CoarseMatching
+from .common import map_pair, map_to_tokens
+from .fine import FineMatching, FinePreprocess
+
+
+def check_image_size(image: torch.Tensor, name: str) -> None:
+    if image.ndim != 4 or image.shape[1] != 1:
+        raise ValueError(f"{name} must be a (B, 1, H, W) grayscale tensor, got shape {tuple(image.shape)}")
+    h, w = image.shape[-2:]
+    if h % 8 or w % 8:
+        raise ValueError(f"{name} is {h}x{w}: VMatcher needs height and width that are multiples of 8")
+    if h < 32 or w < 32:
+        raise ValueError(f"{name} is {h}x{w}: VMatcher needs at least 32 px per side")
+
+
+def _nan_to_zero(x: torch.Tensor) -> torch.Tensor:
+    return torch.nan_to_num(x, nan=0.0, posinf=torch.inf, neginf=-torch.inf) if torch.isnan(x).any() else x
+
+
+class VMatcher(nn.Module):
+    def __init__(self, config: VMatcherConfig | None = None):
+        super().__init__()
+        self.config = config = config or VMatcherConfig()
+        d_model = config.mamba.d_model
+        if d_model != config.backbone.block_dims[2]:
+            raise ValueError("d_model must equal the last backbone width (there is no projection)")
+        self.backbone = VGGBackbone()
+        self.vim_layers = build_blocks(config)
+        self.norm_i = RMSNorm(d_model, config.mamba.norm_eps)
+        self.norm_f = RMSNorm(d_model, config.mamba.norm_eps)
+        self.fine_preprocess = FinePreprocess(config.backbone.block_dims, config.fine.fine_window_size)
+        self.coarse_matching = CoarseMatching(config.coarse)
+        self.fine_matching = FineMatching(config.fine)
+
+    def encode(self, image0: torch.Tensor, image1: torch.Tensor) -> dict:
+        """Backbone and layer stack -> coarse features after ``norm_f`` (fp32) and the fine backbone taps."""
+        for name, image in (("image0", image0), ("image1", image1)):
+            check_image_size(image, name)
+        feats0, feats1 = map_pair(self.backbone, image0, image1)
+        hw0_c, hw1_c = tuple(feats0["feats_c"].shape[2:]), tuple(feats1["feats_c"].shape[2:])
+        x0, x1 = map_pair(lambda f: self.norm_i(map_to_tokens(f)), feats0["feats_c"], feats1["feats_c"])
+        feat_c0, feat_c1 = run_blocks(self.vim_layers, self.norm_f, x0, x1, hw0_c, hw1_c)
+        if self.config.replace_nan:
+            feat_c0, feat_c1 = _nan_to_zero(feat_c0), _nan_to_zero(feat_c1)
+        stride = self.config.backbone.resolution_ratio
+        return {
+            "bs": image0.shape[0], "hw0_i": tuple(image0.shape[2:]), "hw1_i": tuple(image1.shape[2:]),
+            "hw0_c": hw0_c, "hw1_c": hw1_c,
+            "hw0_f": (hw0_c[0] * stride, hw0_c[1] * stride), "hw1_f": (hw1_c[0] * stride, hw1_c[1] * stride),
+            "feat_c0": feat_c0, "feat_c1": feat_c1,
+            "feats_x2": (feats0["feats_x2"], feats1["feats_x2"]),
+            "feats_x1": (feats0["feats_x1"], feats1["feats_x1"]),
+        }
+
+    def fine_windows(self, enc: dict, b_ids: torch.Tensor, i_ids: torch.Tensor,
+                     j_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Fine feature windows (M, 64, 64) and (M, 100, 64) for the given coarse matches."""
+        scale = enc["feat_c0"].shape[-1] ** 0.5  # coarse features are divided by sqrt(256) first (upstream)
+        win0, win1 = self.fine_preprocess(enc["feat_c0"] / scale, enc["feat_c1"] / scale, enc["feats_x2"],
+                                          enc["feats_x1"], enc["hw0_c"], enc["hw1_c"], b_ids, i_ids, j_ids)
+        if self.config.replace_nan:
+            win0, win1 = _nan_to_zero(win0), _nan_to_zero(win1)
+        return win0, win1
+
+    def forward(self, image0: torch.Tensor, image1: torch.Tensor, scale0: torch.Tensor | None = None,
+                scale1: torch.Tensor | None = None) -> dict:
+        """Match a batch of image pairs (B, 1, H, W) in [0, 1]; H, W multiples of 8 (sizes may differ).
+
+        ``scale0``/``scale1`` (B, 2) map keypoints to original pixels as upstream (x * scale).
+        Final matches: ``mkpts0_f``, ``mkpts1_f`` (M, 2, x/y), ``mconf`` (M,), batch index ``m_bids``.
+        """
+        data = self.encode(image0, image1)
+        feat_c0, feat_c1 = data.pop("feat_c0"), data.pop("feat_c1")
+        data.update(self.coarse_matching(feat_c0, feat_c1, data["hw0_i"], data["hw0_c"], data["hw1_c"],
+                                         scale0, scale1))
+        data["feat_c0"], data["feat_c1"] = feat_c0, feat_c1
+        win0, win1 = self.fine_windows(data, data["b_ids"], data["i_ids"], data["j_ids"])
+        for key in ("feat_c0", "feat_c1", "feats_x2", "feats_x1"):
+            del data[key]
+        fine_scale = data["hw0_i"][0] / data["hw0_f"][0]
+        s0 = fine_scale * scale0[data["b_ids"]] if scale0 is not None else fine_scale
+        s1 = fine_scale * scale1[data["b_ids"]] if scale1 is not None else fine_scale
+        fine = self.fine_matching(win0, win1, data["mkpts0_c"], data["mkpts1_c"], s0, s1)
+        if not self.training:
+            fine.pop("conf_matrix_f"), fine.pop("sim_matrix_ff")
+        data.update(fine)
+        data["W"] = self.config.fine.fine_window_size
+        return data
+
+    def fuse(self) -> "VMatcher":
+        """Fold the backbone BNs into their convs for inference (exact up to rounding)."""
+        self.eval()
+        self.backbone.fuse()
+        return self

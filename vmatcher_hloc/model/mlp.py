@@ -1,0 +1,24 @@
+"""Gated MLP block mixer (spec §5.6): out = fc2(a * SiLU(g)) with [a, g] = fc1(x), no biases."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .common import GridSize, map_pair
+
+
+class GatedMLP(nn.Module):
+    def __init__(self, d_model: int = 256, expand: int = 2):
+        super().__init__()
+        hidden = expand * d_model
+        self.fc1 = nn.Linear(d_model, 2 * hidden, bias=False)
+        self.fc2 = nn.Linear(hidden, d_model, bias=False)
+
+    def forward_single(self, x: torch.Tensor) -> torch.Tensor:
+        a, gate = self.fc1(x).chunk(2, dim=-1)
+        return self.fc2(a * F.silu(gate))
+
+    def forward(self, x0: torch.Tensor, x1: torch.Tensor, hw0: GridSize, hw1: GridSize):
+        return map_pair(self.forward_single, x0, x1)
