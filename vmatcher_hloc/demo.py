@@ -1,0 +1,88 @@
+"""``vmatcher-hloc demo``: match the Middlebury motorcycle stereo pair shipped with scikit-image and score
+the matches against its ground-truth disparity (x_right = x_left - d; invalid pixels are +inf)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+
+def stereo_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(left RGB, right RGB, disparity of the left image) from scikit-image's bundled data."""
+    from skimage.data import stereo_motorcycle
+
+    return stereo_motorcycle()
+
+
+def disparity_errors(kpts0: np.ndarray, kpts1: np.ndarray, disparity: np.ndarray) -> np.ndarray:
+    """Distance (px) of each right keypoint from (x0 - d(x0, y0), y0); NaN where no valid GT.
+
+    d is interpolated bilinearly at the left keypoint; any invalid (+inf) neighbour makes it NaN.
+    """
+    from scipy.ndimage import map_coordinates
+
+    d = disparity.astype(np.float64)
+    d[~np.isfinite(d)] = np.nan
+    coords = np.stack([kpts0[:, 1], kpts0[:, 0]]).astype(np.float64)  # (row, col)
+    d_at = map_coordinates(d, coords, order=1, mode="constant", cval=np.nan) if len(kpts0) else np.zeros(0)
+    expected = np.stack([kpts0[:, 0] - d_at, kpts0[:, 1]], axis=1)
+    return np.linalg.norm(kpts1 - expected, axis=1)
+
+
+def evaluate(result: dict[str, Any], disparity: np.ndarray) -> dict[str, float]:
+    errors = disparity_errors(result["keypoints0"], result["keypoints1"], disparity)
+    valid = np.isfinite(errors)
+    n_valid = int(valid.sum())
+    return {
+        "matches": len(errors), "with_gt": n_valid,
+        "within_1px": float((errors[valid] <= 1).mean()) if n_valid else float("nan"),
+        "within_3px": float((errors[valid] <= 3).mean()) if n_valid else float("nan"),
+        "median_error_px": float(np.median(errors[valid])) if n_valid else float("nan"),
+        "errors": errors,
+    }
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    import cv2
+
+    from .api import draw_matches, model_from_args
+
+    left, right, disparity = stereo_pair()
+    matcher = model_from_args(args)
+    matcher.match(left, right, args.resize_max)  # warm-up: JIT kernels, allocator
+    result = matcher.match(left, right, args.resize_max)
+    stats = evaluate(result, disparity)
+    errors = stats.pop("errors")
+    print(f"Middlebury motorcycle (scikit-image), {left.shape[1]}x{left.shape[0]} px, model {matcher.name}, "
+          f"weights: {matcher.weights}, precision {matcher.precision} on {matcher.device}")
+    print(f"  matches: {stats['matches']}  (with valid GT disparity: {stats['with_gt']})")
+    print(f"  time: {result['time'] * 1000:.0f} ms per pair (network forward, after one warm-up run)")
+    print(f"  within 1 px of GT: {stats['within_1px']:.1%}   within 3 px: {stats['within_3px']:.1%}   "
+          f"median error: {stats['median_error_px']:.2f} px")
+    if matcher.weights == "random":
+        print("  NOTE: random weights - these numbers only show the plumbing works.")
+    correct = np.where(np.isfinite(errors), errors <= 3, False)
+    canvas = draw_matches(cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), cv2.cvtColor(right, cv2.COLOR_RGB2GRAY),
+                          result["keypoints0"], result["keypoints1"], correct)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), canvas):
+        raise ValueError(f"cannot write picture {out}")
+    print(f"  picture (green: within 3 px of GT, red: wrong or no GT): {out}")
+    return 0
+
+
+def add_subcommands(subparsers: Any) -> None:
+    from .api import add_model_arguments
+
+    p = subparsers.add_parser("demo", help="match the Middlebury stereo pair and score it against GT")
+    add_model_arguments(p)
+    p.add_argument("--resize-max", type=int, default=None)
+    p.add_argument("--out", default="demo_matches.png", help="match picture to write")
+    p.set_defaults(func=run_demo)
