@@ -1,0 +1,312 @@
+"""Vectorised keypoint quantization, merging and match assignment with hloc's ``match_dense`` semantics (spec §7).
+
+hloc turns raw dense matches into per-image keypoints with Python loops (a ``Counter`` per cell, tuples as dict
+keys). This module computes the same result with numpy, exactly:
+
+* cells (at most one keypoint each) and sub-bins come from ``to_cpts`` in float32, like hloc; a cell's id is the
+  order of its first appearance in the image's stream of raw keypoints (seeds first, then pairs in the sorted
+  aggregation order, image0 side before image1 side);
+* sub-bin weights are summed in float32 in the same order as hloc's ``Counter`` (``np.add.at`` is sequential), so
+  sums are bit-identical; the winning sub-bin of a cell is the largest sum, ties to the first-inserted sub-bin
+  (``Counter.most_common(1)`` uses ``max``);
+* ``score`` dtypes follow hloc's list-to-array promotion (float64 as soon as a winning sum is a Python float, i.e.
+  a seed-only bin);
+* n-to-1 removal reproduces hloc's ``get_grouped_ids`` order (``np.argsort``) so that score ties resolve alike.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, OrderedDict
+from itertools import chain
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+from scipy.spatial import KDTree
+
+
+def to_cpts(kpts: np.ndarray, ps: float) -> np.ndarray:
+    """Snap keypoints to the centres of a ``ps``-pixel grid (hloc ``to_cpts``, as an (N, 2) array); ps 0: unchanged."""
+    if ps > 0.0:
+        kpts = np.round(np.round((kpts + 0.5) / ps) * ps - 0.5, 2)
+    return kpts
+
+
+def coord_keys(cpts: np.ndarray) -> np.ndarray:
+    """One uint64 per (x, y) float32 pair, equal iff the coordinates are equal (−0.0 folded onto +0.0)."""
+    c = np.ascontiguousarray(cpts, dtype=np.float32) + np.float32(0.0)
+    if len(c) == 0:
+        return np.zeros(0, np.uint64)
+    return c.view(np.uint64).reshape(-1)
+
+
+def _group_first_argmax(ids: np.ndarray, scores: np.ndarray) -> np.ndarray:
+    """Per distinct id, the index with the highest score; ties to the first index in ``np.argsort(ids)`` order."""
+    order = np.argsort(ids)  # same call as hloc's get_grouped_ids: identical tie order
+    sid, ss = ids[order], scores[order]
+    starts = np.flatnonzero(np.r_[True, sid[1:] != sid[:-1]])
+    gmax = np.maximum.reduceat(ss, starts)
+    group = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(sid)]))
+    cand = np.flatnonzero(ss == gmax[group])
+    gc = group[cand]
+    first = cand[np.r_[True, gc[1:] != gc[:-1]]]
+    return order[first]
+
+
+def kpids_to_matches0(kpt_ids0: np.ndarray, kpt_ids1: np.ndarray,
+                      scores: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Keypoint ids of raw matches -> hloc ``matches0`` (int32) and ``matching_scores0`` (float16), mutual-best only."""
+    valid = (kpt_ids0 != -1) & (kpt_ids1 != -1)
+    m0 = np.asarray(kpt_ids0[valid], dtype=np.int64)
+    m1 = np.asarray(kpt_ids1[valid], dtype=np.int64)
+    s = scores[valid]
+    if len(m0) == 0:
+        return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.float16)
+    keep = np.intersect1d(_group_first_argmax(m0, s), _group_first_argmax(m1, s))
+    if len(keep) == 0:
+        return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.float16)
+    n = int(m0[keep].max()) + 1
+    matches0 = np.full(n, -1, dtype=np.int32)
+    scores0 = np.zeros(n, dtype=np.float64)
+    matches0[m0[keep]] = m1[keep]
+    scores0[m0[keep]] = s[keep]
+    return matches0, scores0.astype(np.float16)
+
+
+class FixedKeypoints:
+    """Keypoints that never change (reference features or a finished image): nearest-neighbour snapping."""
+
+    def __init__(self, keypoints: np.ndarray):
+        self.keypoints = np.asarray(keypoints)
+        self._tree = None
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+    def assign(self, kpts: np.ndarray, max_error: float) -> np.ndarray:
+        """Id of the nearest keypoint within ``max_error`` (hloc ``assign_keypoints(update=False)``), else −1."""
+        if len(self.keypoints) == 0 or len(kpts) == 0:
+            return np.full(len(kpts), -1, dtype=np.int64)
+        if self._tree is None:
+            self._tree = KDTree(np.array(self.keypoints))
+        dist, ids = self._tree.query(kpts)
+        ids = np.asarray(ids, dtype=np.int64)
+        ids[~(dist <= max_error)] = -1
+        return ids
+
+
+class Quantizer:
+    """Incremental cell/sub-bin state of one image being quantized (hloc ``assign_keypoints(update=True)``).
+
+    Cell ids are assigned immediately (needed for ``matches0``); sub-bin contributions are buffered and reduced on
+    ``consolidate`` (automatically when the buffer grows, and at ``finalize``).
+    """
+
+    def __init__(self, acc_dtype=np.float32, buffer_limit: int = 2_000_000):
+        self.acc_dtype = np.dtype(acc_dtype)
+        self.buffer_limit = buffer_limit
+        self.n_cells = 0
+        self._keys = np.zeros(0, np.uint64)  # sorted cell keys
+        self._ids = np.zeros(0, np.int64)  # their ids
+        self._seq = 0  # running position in the contribution stream
+        self._buf: List[tuple] = []
+        self._buf_len = 0
+        # consolidated (cell, sub-bin) combos
+        self._c_cell = np.zeros(0, np.int64)
+        self._c_bkey = np.zeros(0, np.uint64)
+        self._c_bxy = np.zeros((0, 2), np.float32)
+        self._c_sum = np.zeros(0, self.acc_dtype)
+        self._c_first = np.zeros(0, np.int64)
+        self._c_py = np.zeros(0, bool)  # sum is still a Python float (seed weights only)
+
+    def _cell_ids(self, keys: np.ndarray) -> np.ndarray:
+        u, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+        pos = np.searchsorted(self._keys, u)
+        found = pos < len(self._keys)
+        found[found] = self._keys[pos[found]] == u[found]
+        ids_u = np.empty(len(u), np.int64)
+        ids_u[found] = self._ids[pos[found]]
+        new = np.flatnonzero(~found)
+        if len(new):
+            new = new[np.argsort(first[new], kind="stable")]
+            ids_u[new] = self.n_cells + np.arange(len(new))
+            self.n_cells += len(new)
+            srt = np.sort(new)  # u is sorted, so inserting in u order keeps self._keys sorted
+            self._keys = np.insert(self._keys, pos[srt], u[srt])
+            self._ids = np.insert(self._ids, pos[srt], ids_u[srt])
+        return ids_u[inv.reshape(-1)]
+
+    def assign(self, kpts: np.ndarray, max_error: float, cell_size: Optional[float] = None,
+               weights: Optional[np.ndarray] = None) -> np.ndarray:
+        """Quantize raw keypoints into cells and add ``weights`` (None: Python 1.0) to their sub-bins; return cell ids."""
+        n = len(kpts)
+        if n == 0:
+            return np.zeros(0, dtype=np.int64)
+        ps = cell_size if cell_size is not None else max_error
+        ps = max(ps, max_error)
+        ids = self._cell_ids(coord_keys(to_cpts(kpts, ps)))
+        bpts = np.asarray(to_cpts(kpts, int(max_error)), dtype=np.float32)
+        py = weights is None
+        if py:
+            w = np.ones(n, self.acc_dtype)
+        else:
+            w = np.asarray(weights)
+        self._buf.append((ids, coord_keys(bpts), bpts, w, np.full(n, py), self._seq))
+        self._seq += n
+        self._buf_len += n
+        if self._buf_len >= self.buffer_limit:
+            self.consolidate()
+        return ids
+
+    def consolidate(self) -> None:
+        """Reduce buffered contributions into the (cell, sub-bin) table with hloc's sequential sums."""
+        if not self._buf:
+            return
+        ns = len(self._c_cell)
+        cell = np.concatenate([self._c_cell] + [b[0] for b in self._buf])
+        bkey = np.concatenate([self._c_bkey] + [b[1] for b in self._buf])
+        bxy = np.concatenate([self._c_bxy] + [b[2] for b in self._buf])
+        w = np.concatenate([b[3] for b in self._buf]).astype(self.acc_dtype, copy=False)
+        py = np.concatenate([self._c_py] + [b[4] for b in self._buf])
+        pos = np.concatenate([self._c_first] + [s + np.arange(len(b[0])) for *b, s in self._buf])
+        self._buf, self._buf_len = [], 0
+        ub, binv = np.unique(bkey, return_inverse=True)
+        key = cell * np.int64(len(ub)) + binv.reshape(-1)
+        uk, first, inv = np.unique(key, return_index=True, return_inverse=True)
+        inv = inv.reshape(-1)
+        acc = np.zeros(len(uk), self.acc_dtype)
+        acc[inv[:ns]] = self._c_sum  # existing combos are unique: plain assignment keeps their sums
+        np.add.at(acc, inv[ns:], w)  # sequential, in contribution order
+        nonpy = np.zeros(len(uk), bool)
+        nonpy[inv[~py]] = True
+        self._c_cell, self._c_bkey, self._c_bxy = cell[first], bkey[first], bxy[first]
+        self._c_sum, self._c_first, self._c_py = acc, pos[first], ~nonpy
+
+    def finalize(self, max_kps: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray]:
+        """Winning sub-bin per cell -> ``(keypoints float32 (K, 2), score (K,))``; top ``max_kps`` by score if truthy."""
+        self.consolidate()
+        order = np.lexsort((self._c_first, -self._c_sum, self._c_cell))
+        cell = self._c_cell[order]
+        win = order[np.r_[True, cell[1:] != cell[:-1]]] if len(cell) else order
+        kps = self._c_bxy[win].astype(np.float32)
+        py = self._c_py[win]
+        score = self._c_sum[win].astype(np.float64 if py.any() else self.acc_dtype)
+        if max_kps:
+            top = np.argsort(score)[::-1][:min(max_kps, len(kps))]
+            kps, score = kps[top], score[top]
+        if len(kps) == 0:  # project decision: (0, 2) keypoints, not hloc's (0,) quirk
+            kps, score = np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
+        return kps, score
+
+
+def sort_pairs(pairs: Sequence[Tuple[str, str]]) -> List[Tuple[str, str]]:
+    """hloc's aggregation order: by min(#pairs of name0, #pairs of name1), then by the pair (lets images finish early)."""
+    per_image = Counter(chain.from_iterable(pairs))
+    return [p for _, p in sorted(zip([min(per_image[a], per_image[b]) for a, b in pairs], pairs))]
+
+
+class LRU(OrderedDict):
+    """Small cache of ``FixedKeypoints`` (their KD-trees) for the re-assignment pass."""
+
+    def __init__(self, build, maxsize: int = 512):
+        super().__init__()
+        self.build, self.maxsize = build, maxsize
+
+    def get_item(self, key):
+        if key in self:
+            self.move_to_end(key)
+            return self[key]
+        value = self[key] = self.build(key)
+        if len(self) > self.maxsize:
+            self.popitem(last=False)
+        return value
+
+
+def aggregate(pairs: Sequence[Tuple[str, str]], read_raw, required: set, fixed: Dict[str, np.ndarray],
+              max_error: float, cell_size: Optional[float], max_kps: Optional[int] = None,
+              seeds: Optional[Dict[str, Tuple[np.ndarray, Optional[np.ndarray]]]] = None,
+              progress=None, on_finished=None):
+    """hloc ``aggregate_matches`` (spec §7.4) over ``pairs`` (already in aggregation order).
+
+    ``read_raw(name0, name1) -> (kpts0, kpts1, scores)``; ``fixed``: keypoints of reference images; ``seeds``:
+    existing keypoints of re-quantized images with their weights (None = 1.0). Returns ``(keypoints, matches0)``:
+    ``{name: (kps, score)}`` for every required image, in finishing order, and, when ``max_kps is None``, the
+    ``(matches0, matching_scores0)`` of every pair (otherwise ``{}``; they are rebuilt by ``assign_matches``).
+    ``on_finished(name, kps, score)`` is called as soon as an image has seen all its pairs.
+    """
+    seeds = seeds or {}
+    remaining = Counter(chain.from_iterable(pairs))
+    fixed_kp = {name: FixedKeypoints(kps) for name, kps in fixed.items()}
+    quant: Dict[str, Quantizer] = {}
+    done: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
+    matches: Dict[Tuple[str, str], Tuple[np.ndarray, np.ndarray]] = {}
+
+    def quantizer(name, dtype):
+        q = quant.get(name)
+        if q is None:
+            q = quant[name] = Quantizer(np.result_type(dtype, np.float32))
+            if name in seeds:
+                kps, w = seeds[name]
+                q.assign(np.asarray(kps), max_error, cell_size, w)
+        return q
+
+    for name0, name1 in pairs:
+        kpts0, kpts1, scores = read_raw(name0, name1)
+        assert len(kpts0) == len(scores) == len(kpts1), (name0, name1)
+        update0, update1 = name0 in required, name1 in required
+        if update0 and not update1 and max_kps is None:
+            max_error0 = cell_size0 = 0.0  # localization mode: raw query keypoints (assumes query = name0)
+        else:
+            max_error0, cell_size0 = max_error, cell_size
+        ids = []
+        for name, kpts, upd, me, cs in ((name0, kpts0, update0, max_error0, cell_size0),
+                                        (name1, kpts1, update1, max_error, cell_size)):
+            if upd:
+                ids.append(quantizer(name, scores.dtype).assign(kpts, me, cs, scores))
+            else:
+                ref = fixed_kp.get(name)
+                if ref is None:
+                    ref = fixed_kp[name] = FixedKeypoints(np.zeros((0, 2), np.float32))
+                ids.append(ref.assign(kpts, me))
+        if max_kps is None:
+            matches[(name0, name1)] = kpids_to_matches0(ids[0], ids[1], scores)
+        for name in (name0, name1):
+            remaining[name] -= 1
+            if remaining[name] > 0 or name not in required:
+                continue
+            q = quant.pop(name, None) or quantizer(name, np.float32)
+            quant.pop(name, None)  # quantizer() above may have re-created it
+            done[name] = q.finalize(max_kps)
+            if on_finished is not None:
+                on_finished(name, *done[name])
+        if progress is not None:
+            progress.update(1)
+    for name in required:  # images in no pair (only seeds) are not written, as in hloc
+        quant.pop(name, None)
+    return done, matches
+
+
+def assign_matches(kpts0: np.ndarray, kpts1: np.ndarray, scores: np.ndarray, ref0: FixedKeypoints,
+                   ref1: FixedKeypoints, max_error: float) -> Tuple[np.ndarray, np.ndarray]:
+    """Re-snap one pair's raw matches to final keypoints within ``max_error`` (hloc ``assign_matches``, spec §7.6)."""
+    return kpids_to_matches0(ref0.assign(kpts0, max_error), ref1.assign(kpts1, max_error), scores)
+
+
+def merge_in_memory(conf: dict, pairs: Sequence[Tuple[str, str]], raw: dict, required: set,
+                    fixed: Optional[Dict[str, np.ndarray]] = None, seeds: Optional[dict] = None,
+                    max_kps: Optional[int] = None):
+    """Whole merging stage on in-memory raw matches ``raw[(n0, n1)] = (kpts0, kpts1, scores)`` (tests, benchmarks).
+
+    Returns ``({name: (keypoints, score)}, {pair: (matches0, matching_scores0)})``.
+    """
+    fixed = dict(fixed or {})
+    required = set(required) - set(fixed)
+    order = sort_pairs(list(pairs))
+    features, matches = aggregate(order, lambda a, b: raw[(a, b)], required, fixed, conf["max_error"],
+                                  conf["cell_size"], max_kps, seeds)
+    if max_kps is not None:
+        refs = {name: FixedKeypoints(kps) for name, kps in chain(fixed.items(),
+                                                                  ((n, f[0]) for n, f in features.items()))}
+        empty = FixedKeypoints(np.zeros((0, 2), np.float32))
+        matches = {(a, b): assign_matches(*raw[(a, b)], refs.get(a, empty), refs.get(b, empty), conf["max_error"])
+                   for a, b in order}
+    return features, matches
