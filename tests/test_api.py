@@ -1,0 +1,160 @@
+"""Public API, input handling, error messages and the match-pair / demo CLI."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import vmatcher_hloc
+from vmatcher_hloc import cli
+from vmatcher_hloc.api import resolve_precision
+from vmatcher_hloc.demo import disparity_errors
+from vmatcher_hloc.errors import CheckpointError, ImageError
+from vmatcher_hloc.images import load_grayscale, prepare, to_original
+
+from tests.helpers import FIXTURES
+
+T_CKPT = FIXTURES / "parity_T" / "vmatcher_T_random.ckpt"
+
+
+@pytest.fixture(scope="module")
+def matcher():
+    return vmatcher_hloc.load_model("vmatcher-t", weights=T_CKPT, precision="fp32", device="cpu", thr=0.0)
+
+
+@pytest.fixture()
+def image_files(tmp_path):
+    from skimage.data import astronaut
+
+    img = cv2.resize(astronaut(), (160, 120))
+    p0, p1 = tmp_path / "a b.png", tmp_path / "sub" / "b.jpg"
+    p1.parent.mkdir()
+    cv2.imwrite(str(p0), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(p1), cv2.cvtColor(np.ascontiguousarray(img[:, ::-1]), cv2.COLOR_RGB2BGR))
+    return p0, p1
+
+
+def test_random_init_warns_loudly() -> None:
+    with pytest.warns(UserWarning, match="RANDOM weights"):
+        m = vmatcher_hloc.load_model("vmatcher-t", weights=None, precision="fp32", device="cpu") \
+            if vmatcher_hloc.api.resolve_weights("vmatcher-t", None) is None else pytest.skip("weights shipped")
+    assert m.weights == "random"
+
+
+def test_match_paths_and_arrays_agree(matcher, image_files) -> None:
+    p0, p1 = image_files
+    from_paths = matcher.match(p0, p1)
+    gray0 = cv2.imread(str(p0), cv2.IMREAD_GRAYSCALE)
+    gray1 = cv2.imread(str(p1), cv2.IMREAD_GRAYSCALE)
+    from_arrays = matcher.match(gray0[..., None], gray1.astype(np.float32) / 255.0)
+    rgb0 = cv2.cvtColor(cv2.imread(str(p0)), cv2.COLOR_BGR2RGB)
+    assert np.abs(load_grayscale(rgb0) - gray0 / 255.0).max() <= 1 / 255 + 1e-6  # RGB arrays -> same gray
+    assert len(from_paths["scores"]) > 0
+    np.testing.assert_allclose(from_paths["keypoints0"], from_arrays["keypoints0"], atol=1e-4)
+    np.testing.assert_allclose(from_paths["keypoints1"], from_arrays["keypoints1"], atol=1e-4)
+    assert from_paths["keypoints0"].dtype == np.float32 and from_paths["keypoints0"].shape[1] == 2
+    assert from_paths["sizes"] == [(160, 120), (160, 120)]
+
+
+def test_keypoints_are_in_original_pixels(matcher, monkeypatch) -> None:
+    """A 100x70 image is processed at 96x64; a keypoint at processed (x, y) maps to (x+.5)*s-.5."""
+    def fake(image0, image1):
+        assert image0.shape[-2:] == (64, 96)
+        k = torch.tensor([[0.0, 0.0], [95.0, 63.0], [47.5, 31.5]])
+        return {"keypoints0": k, "keypoints1": k, "scores": torch.ones(3)}
+
+    monkeypatch.setattr(matcher, "match_tensors", fake)
+    out = matcher.match(np.zeros((70, 100), np.uint8), np.zeros((70, 100), np.uint8))
+    sx, sy = 100 / 96, 70 / 64
+    expected = np.array([[0.5 * sx - 0.5, 0.5 * sy - 0.5], [95.5 * sx - 0.5, 63.5 * sy - 0.5],
+                         [48 * sx - 0.5, 32 * sy - 0.5]], np.float32)
+    np.testing.assert_allclose(out["keypoints0"], expected, atol=1e-5)
+    # the centre of the image stays the centre
+    np.testing.assert_allclose(out["keypoints0"][2], [(100 - 1) / 2, (70 - 1) / 2], atol=1e-4)
+
+
+def test_resize_max_and_multiple_of_8() -> None:
+    prep = prepare(np.zeros((500, 741), np.float32), resize_max=320)
+    assert prep.tensor.shape[-2:] == (216, 320)
+    np.testing.assert_allclose(prep.scale, [741 / 320, 500 / 216])
+    np.testing.assert_allclose(to_original(np.array([[319.5, 215.5]]), prep.scale), [[740.5, 499.5]], atol=1e-4)
+
+
+def test_bad_images(tmp_path, matcher) -> None:
+    with pytest.raises(ImageError, match="not found: .*missing.png"):
+        matcher.match(tmp_path / "missing.png", tmp_path / "missing.png")
+    corrupt = tmp_path / "corrupt.jpg"
+    corrupt.write_bytes(b"not a jpeg at all")
+    with pytest.raises(ImageError, match="cannot read image .*corrupt.jpg"):
+        load_grayscale(corrupt)
+    with pytest.raises(ImageError, match="at least 32 px"):
+        matcher.match(np.zeros((20, 100), np.uint8), np.zeros((64, 64), np.uint8))
+    with pytest.raises(ImageError, match="expected a HxW or HxWx3 image"):
+        matcher.match(np.zeros((2, 64, 64, 3), np.uint8), np.zeros((64, 64), np.uint8))
+    with pytest.raises(ImageError, match="expected an image array"):
+        matcher.match(np.array([object()]), np.zeros((64, 64), np.uint8))
+    with pytest.raises(ImageError, match=r"float images must be in \[0, 1\]"):
+        matcher.match(np.full((64, 64), 200.0), np.zeros((64, 64), np.uint8))
+
+
+def test_wrong_variant_checkpoint() -> None:
+    with pytest.raises(CheckpointError) as err:
+        vmatcher_hloc.load_model("vmatcher-b", weights=T_CKPT, precision="fp32", device="cpu")
+    message = str(err.value)
+    assert "vmatcher_T_random.ckpt" in message and "vmatcher-t" in message and "missing" in message
+
+
+def test_load_model_from_checkpoint_detects_variant() -> None:
+    m = vmatcher_hloc.load_model_from_checkpoint(T_CKPT, precision="fp32", device="cpu")
+    assert m.name == "vmatcher-t" and len(m.net.vim_layers) == 14
+
+
+def test_precision_resolution() -> None:
+    cpu = torch.device("cpu")
+    assert resolve_precision("fp32", cpu) == "fp32"
+    assert resolve_precision("auto", cpu) in ("bf16", "fp32")
+    assert resolve_precision("auto", torch.device("cuda")) == "fp16"
+    with pytest.raises(ValueError, match="needs a CUDA device"):
+        resolve_precision("fp16", cpu)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        resolve_precision("int8", cpu)
+
+
+def test_cli_match_pair(image_files, tmp_path, capsys) -> None:
+    p0, p1 = image_files
+    out_png, out_json = tmp_path / "m.png", tmp_path / "m.json"
+    code = cli.main(["match-pair", str(p0), str(p1), "--weights", str(T_CKPT), "--precision", "fp32",
+                     "--out", str(out_png), "--json", str(out_json)])
+    assert code == 0
+    printed = capsys.readouterr().out
+    data = json.loads(out_json.read_text())
+    assert f"{len(data['scores'])} matches in" in printed
+    assert len(data["keypoints0"]) == len(data["scores"])
+    picture = cv2.imread(str(out_png))
+    assert picture.shape == (120, 320, 3)
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys) -> None:
+    code = cli.main(["match-pair", str(tmp_path / "nope.png"), str(tmp_path / "nope.png"),
+                     "--weights", str(T_CKPT), "--precision", "fp32"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "nope.png" in err and len(err.splitlines()) == 1
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"garbage")
+    code = cli.main(["match-pair", str(tmp_path / "x.png"), str(tmp_path / "x.png"), "--weights", str(bad)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "bad.ckpt" in err and len(err.splitlines()) == 1
+
+
+def test_disparity_errors() -> None:
+    disparity = np.full((10, 20), 3.0, np.float32)
+    disparity[:, 15:] = np.inf
+    k0 = np.array([[10.0, 5.0], [12.0, 2.0], [16.0, 5.0]])
+    k1 = np.array([[7.0, 5.0], [7.0, 2.0], [13.0, 5.0]])
+    err = disparity_errors(k0, k1, disparity)
+    np.testing.assert_allclose(err[:2], [0.0, 2.0])
+    assert np.isnan(err[2])  # invalid GT disparity
