@@ -1,0 +1,348 @@
+"""Training loop: AdamW, warm-up + cosine decay, gradient accumulation, autocast, timed checkpoints with
+resume, periodic homography validation, CSV/JSON logs.
+
+Checkpoints are Lightning-like: ``state_dict`` holds the official keys with the ``matcher.`` prefix (the
+reference loader accepts the file as is); ``optimizer_states``, ``global_step`` and a ``vmatcher_hloc``
+dict (config, sample counter, wall time, RNG states) make the run resumable.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import logging
+import math
+import os
+import signal
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import default_collate
+
+from ..config import get_config
+from ..errors import VMatcherError
+from .datasets import HomographyConfig, HomographyDataset, load_sources
+from .evaluation import corner_error, estimate_homography, pose_auc
+from .forward import training_forward, use_training_scan
+from .losses import LossConfig, total_loss
+
+logger = logging.getLogger(__name__)
+PREFIX = "matcher."
+
+
+class TrainConfigError(VMatcherError):
+    """A training config file is unreadable or has unknown / ill-typed entries."""
+
+
+@dataclass
+class DataConfig:
+    kind: str = "homography"
+    sources: list = field(default_factory=lambda: ["../shared/data", "skimage:all"])
+    holdout: list = field(default_factory=list)  # substrings of source names kept for validation only
+    exclude: list = field(default_factory=list)  # substrings of source names never used
+    max_side: int = 1024
+    homography: dict = field(default_factory=dict)  # HomographyConfig fields
+    val_homography: dict = field(default_factory=dict)  # overrides for validation pairs
+    val_pairs: int = 64
+    val_seed: int = 12345
+    epoch_length: int = 100000
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 4e-4
+    weight_decay: float = 0.1
+    betas: tuple = (0.9, 0.999)
+    eps: float = 1e-8
+    warmup_steps: int = 200
+    warmup_ratio: float = 0.1
+    total_steps: int = 20000
+    min_lr_ratio: float = 0.05
+    batch_size: int = 2
+    accumulation: int = 2
+    grad_clip: float = 0.0  # 0 = off (reference)
+
+
+@dataclass
+class TrainConfig:
+    model: str = "vmatcher-t"
+    model_overrides: dict = field(default_factory=dict)
+    run_dir: str = "runs/train"
+    seed: int = 66
+    threads: int = 2
+    precision: str = "bf16"  # bf16 | fp16 | fp32 (autocast dtype; fp16 only on CUDA)
+    channels_last: bool = True
+    device: str = "cpu"
+    fast_scan: bool = True
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    loss: dict = field(default_factory=dict)  # LossConfig fields
+    checkpoint_minutes: float = 10.0
+    val_every_steps: int = 250
+    val_every_minutes: float = 0.0  # also validate when this much time passed (0 = off)
+    log_every_steps: int = 10
+    max_steps: int | None = None  # stop after this many optimizer steps in this process
+    max_minutes: float | None = None  # stop after this many minutes in this process
+
+
+def _build(cls, values: dict, where: str):
+    known = {f.name: f for f in fields(cls)}
+    unknown = set(values) - set(known)
+    if unknown:
+        raise TrainConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}; known: {', '.join(known)}")
+    kwargs = {}
+    for name, value in values.items():
+        if name == "data":
+            value = _build(DataConfig, value or {}, f"{where}.data")
+        elif name == "optim":
+            value = _build(OptimConfig, value or {}, f"{where}.optim")
+            value.betas = tuple(value.betas)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None) -> TrainConfig:
+    """Read a YAML training config; ``overrides`` are ``a.b=value`` strings (YAML-parsed values)."""
+    import yaml
+
+    values: dict = {}
+    if path is not None:
+        try:
+            values = yaml.safe_load(Path(path).read_text()) or {}
+        except (OSError, yaml.YAMLError) as err:
+            raise TrainConfigError(f"cannot read training config {path}: {err}") from None
+    for item in overrides or []:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise TrainConfigError(f"override {item!r} must look like key=value")
+        node = values
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = yaml.safe_load(raw)
+    cfg = _build(TrainConfig, values, str(path or "config"))
+    return cfg
+
+
+def lr_at(step: int, o: OptimConfig) -> float:
+    """Linear warm-up from ``warmup_ratio * lr`` to ``lr``, then cosine decay to ``min_lr_ratio * lr``."""
+    if step < o.warmup_steps:
+        return o.lr * (o.warmup_ratio + (1 - o.warmup_ratio) * step / max(1, o.warmup_steps))
+    t = min(1.0, (step - o.warmup_steps) / max(1, o.total_steps - o.warmup_steps))
+    return o.lr * (o.min_lr_ratio + (1 - o.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+def split_sources(cfg: DataConfig, base: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Load all sources and split them into (train, validation) by the ``holdout`` substrings."""
+    items = []
+    for s in cfg.sources:
+        s = str(s)
+        items.append(s if s.startswith("skimage:") or Path(s).is_absolute() else str((base / s).resolve()))
+    sources = load_sources(items, cfg.max_side)
+    sources = {k: v for k, v in sources.items() if not any(e in k for e in cfg.exclude)}
+    val = {k: v for k, v in sources.items() if any(h in k for h in cfg.holdout)}
+    train = {k: v for k, v in sources.items() if k not in val}
+    if not train:
+        raise TrainConfigError(f"no training images in {cfg.sources} (after holdout {cfg.holdout})")
+    return train, val
+
+
+def _autocast(cfg: TrainConfig):
+    device = cfg.device.split(":")[0]
+    if cfg.precision == "fp32":
+        return torch.autocast(device, enabled=False)
+    dtype = torch.bfloat16 if cfg.precision == "bf16" else torch.float16
+    return torch.autocast(device, dtype=dtype)
+
+
+def _to_device(batch: dict, device: str) -> dict:
+    return {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+@torch.no_grad()
+def validate(net, dataset: HomographyDataset, cfg: TrainConfig, method: str = "poselib") -> dict[str, Any]:
+    """Corner-error AUC@3/5/10 px of RANSAC homographies from the model's matches on fixed pairs."""
+    was_training = net.training
+    net.eval()
+    errors, n_matches, t0 = [], [], time.time()
+    for i in range(len(dataset)):
+        s = dataset[i]
+        im0, im1 = s["image0"][None].to(cfg.device), s["image1"][None].to(cfg.device)
+        with _autocast(cfg):
+            out = net(im0, im1)
+        k0, k1 = out["mkpts0_f"].float().cpu().numpy(), out["mkpts1_f"].float().cpu().numpy()
+        H = estimate_homography(k0, k1, out["mconf"].float().cpu().numpy(), 3.0, 1024, method)
+        errors.append(corner_error(H, s["H_0to1"].double().numpy(), tuple(im0.shape[-2:])))
+        n_matches.append(len(k0))
+    net.train(was_training)
+    auc = pose_auc(errors, (3, 5, 10))
+    return {"auc@3": auc[0], "auc@5": auc[1], "auc@10": auc[2], "median_corner_error": float(np.median(errors)),
+            "mean_matches": float(np.mean(n_matches)), "pairs": len(errors), "seconds": time.time() - t0}
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, config_path: str | None = None):
+        self.cfg = cfg
+        torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        base = Path(config_path).resolve().parent.parent if config_path else Path.cwd()
+        self.run_dir = Path(cfg.run_dir) if Path(cfg.run_dir).is_absolute() else (base / cfg.run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if cfg.fast_scan:
+            use_training_scan()
+        from ..model import VMatcher
+
+        self.net = VMatcher(get_config(cfg.model, **cfg.model_overrides)).to(cfg.device).train()
+        if cfg.channels_last:
+            self.net = self.net.to(memory_format=torch.channels_last)
+        o = cfg.optim
+        self.opt = torch.optim.AdamW(self.net.parameters(), lr=o.lr, betas=o.betas, eps=o.eps,
+                                     weight_decay=o.weight_decay)
+        self.loss_cfg = LossConfig(**cfg.loss)
+        train_src, val_src = split_sources(cfg.data, base)
+        hcfg = HomographyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.data.homography.items()})
+        vcfg = copy.deepcopy(hcfg)
+        for k, v in cfg.data.val_homography.items():
+            setattr(vcfg, k, tuple(v) if isinstance(v, list) else v)
+        self.train_set = HomographyDataset(train_src, hcfg, length=cfg.data.epoch_length, seed=cfg.seed)
+        self.val_set = (HomographyDataset(val_src, vcfg, length=cfg.data.val_pairs, seed=cfg.data.val_seed)
+                        if val_src and cfg.data.val_pairs > 0 else None)
+        (self.run_dir / "split.json").write_text(json.dumps(
+            {"train": sorted(train_src), "val": sorted(val_src), "holdout_patterns": cfg.data.holdout,
+             "exclude_patterns": cfg.data.exclude}, indent=1))
+        self.step, self.samples, self.wall, self.best = 0, 0, 0.0, -1.0
+        self._stop = False
+
+    # -- checkpoints ---------------------------------------------------------------------------------
+    def save(self, name: str = "last.ckpt", extra: dict | None = None) -> Path:
+        state = {PREFIX + k: v.detach().cpu().contiguous() for k, v in self.net.state_dict().items()}
+        ckpt = {"state_dict": state, "optimizer_states": [self.opt.state_dict()], "global_step": self.step,
+                "vmatcher_hloc": {"config": json.loads(json.dumps(asdict(self.cfg), default=list)),
+                                  "samples": self.samples, "wall_seconds": self.wall, "best": self.best,
+                                  "torch_rng": torch.get_rng_state(), **(extra or {})}}
+        path = self.run_dir / name
+        tmp = path.with_suffix(".tmp")
+        torch.save(ckpt, tmp)
+        os.replace(tmp, path)
+        return path
+
+    def resume(self, path: str | os.PathLike) -> None:
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        except (OSError, RuntimeError) as err:
+            raise VMatcherError(f"cannot read checkpoint {path}: {err}") from None
+        state = {k[len(PREFIX):] if k.startswith(PREFIX) else k: v for k, v in ckpt["state_dict"].items()}
+        self.net.load_state_dict(state, strict=True)
+        if ckpt.get("optimizer_states"):
+            self.opt.load_state_dict(ckpt["optimizer_states"][0])
+        self.step = int(ckpt.get("global_step", 0))
+        meta = ckpt.get("vmatcher_hloc", {})
+        self.samples, self.wall = int(meta.get("samples", 0)), float(meta.get("wall_seconds", 0.0))
+        self.best = float(meta.get("best", -1.0))
+        if "torch_rng" in meta:
+            torch.set_rng_state(meta["torch_rng"])
+        logger.info("resumed %s at step %d (%d samples, %.1f h)", path, self.step, self.samples, self.wall / 3600)
+
+    # -- loop ----------------------------------------------------------------------------------------
+    def _next_batch(self) -> dict:
+        items = []
+        for _ in range(self.cfg.optim.batch_size):
+            self.train_set.set_epoch(self.samples // len(self.train_set))
+            items.append(self.train_set[self.samples % len(self.train_set)])
+            self.samples += 1
+        return _to_device(default_collate(items), self.cfg.device)
+
+    def _log_val(self, res: dict) -> None:
+        res = {"step": self.step, "samples": self.samples, "wall_hours": self.wall / 3600, **res}
+        with open(self.run_dir / "val_log.jsonl", "a") as f:
+            f.write(json.dumps(res) + "\n")
+        logger.info("val step %d: AUC@3/5/10 %.3f/%.3f/%.3f, median corner error %.2f px, %.0f matches",
+                    self.step, res["auc@3"], res["auc@5"], res["auc@10"], res["median_corner_error"],
+                    res["mean_matches"])
+        score = res["auc@5"]
+        if score > self.best:
+            self.best = score
+            self.save("best.ckpt", {"val": res})
+
+    def run(self) -> None:
+        cfg, o = self.cfg, self.cfg.optim
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: setattr(self, "_stop", True))
+        csv_path = self.run_dir / "train_log.csv"
+        columns = ["step", "samples", "wall_hours", "lr", "loss", "loss_c", "loss_f", "loss_l", "grad_norm",
+                   "num_gt", "num_pred", "steps_per_s", "skipped"]
+        new = not csv_path.exists()
+        csv_file = open(csv_path, "a", newline="")
+        writer = csv.DictWriter(csv_file, fieldnames=columns)
+        if new:
+            writer.writeheader()
+        start, last_ckpt, last_val, last_log = time.time(), time.time(), time.time(), time.time()
+        wall0, acc, n_acc, skipped, step0 = self.wall, {}, 0, 0, self.step
+        from tqdm import tqdm
+
+        bar = tqdm(total=o.total_steps, initial=self.step, mininterval=60, dynamic_ncols=False, ncols=100)
+        while self.step < o.total_steps and not self._stop:
+            lr = lr_at(self.step, o)
+            for group in self.opt.param_groups:
+                group["lr"] = lr
+            self.opt.zero_grad(set_to_none=True)
+            good = 0
+            for _ in range(o.accumulation):
+                batch = self._next_batch()
+                with _autocast(cfg):
+                    out, spv, fspv = training_forward(self.net, batch)
+                    loss, scalars = total_loss(out, spv, fspv, self.loss_cfg, batch.get("mask0"), batch.get("mask1"))
+                if not torch.isfinite(loss):
+                    skipped += 1
+                    continue
+                (loss / o.accumulation).backward()
+                good += 1
+                scalars.update(num_gt=len(spv["spv_b_ids"]) / o.batch_size, num_pred=out["num_pred"] / o.batch_size)
+                for k, v in scalars.items():
+                    acc[k] = acc.get(k, 0.0) + v
+                n_acc += 1
+            if good == 0:
+                continue
+            params = [p for p in self.net.parameters() if p.grad is not None]
+            gnorm = torch.nn.utils.clip_grad_norm_(params, o.grad_clip if o.grad_clip > 0 else float("inf"))
+            if not torch.isfinite(gnorm):
+                skipped += 1
+                self.opt.zero_grad(set_to_none=True)
+                continue
+            self.opt.step()
+            self.step += 1
+            self.wall = wall0 + time.time() - start
+            acc["grad_norm"] = acc.get("grad_norm", 0.0) + float(gnorm) * n_acc / max(1, good)
+            bar.update(1)
+            if self.step % cfg.log_every_steps == 0:
+                now = time.time()
+                row = {k: acc[k] / n_acc for k in acc}
+                row.update(step=self.step, samples=self.samples, wall_hours=round(self.wall / 3600, 4), lr=lr,
+                           steps_per_s=cfg.log_every_steps / (now - last_log), skipped=skipped)
+                writer.writerow({k: (round(v, 5) if isinstance(v, float) else v) for k, v in row.items()
+                                 if k in columns})
+                csv_file.flush()
+                bar.set_postfix(loss=f"{row['loss']:.3f}", lr=f"{lr:.1e}")
+                acc, n_acc, last_log = {}, 0, now
+            if time.time() - last_ckpt > cfg.checkpoint_minutes * 60:
+                self.save()
+                last_ckpt = time.time()
+            due_steps = cfg.val_every_steps and self.step % cfg.val_every_steps == 0
+            due_time = cfg.val_every_minutes and time.time() - last_val > cfg.val_every_minutes * 60
+            if self.val_set is not None and (due_steps or due_time):
+                self._log_val(validate(self.net, self.val_set, cfg))
+                last_val = time.time()
+            if cfg.max_steps is not None and self.step - step0 >= cfg.max_steps:
+                break
+            if cfg.max_minutes is not None and time.time() - start > cfg.max_minutes * 60:
+                break
+        bar.close()
+        csv_file.close()
+        self.wall = wall0 + time.time() - start
+        self.save()
+        logger.info("stopped at step %d; checkpoint %s", self.step, self.run_dir / "last.ckpt")
