@@ -1,0 +1,287 @@
+"""Selective scan: every implementation against the sequential reference loop, gradients, dispatch, fallback."""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import sys
+
+import pytest
+import torch
+
+from vmatcher_hloc.model import scan
+
+HAS_NUMBA = importlib.util.find_spec("numba") is not None
+REF = scan.selective_scan_ref  # unpatched, for fakes
+IMPLS = ["chunked", pytest.param("numba", marks=pytest.mark.skipif(not HAS_NUMBA, reason="numba missing"))]
+
+
+def make_inputs(b=2, d=8, n=16, l=37, delta_range=(-5.0, 2.0), a_range=(1.0, 16.0), seed=0,
+                dtype=torch.float32):
+    """Random scan inputs; |A| log-uniform in a_range, pre-softplus delta uniform in delta_range."""
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor(a_range).log()
+    A = -torch.exp(lo + (hi - lo) * torch.rand(d, n, generator=g))
+    delta = delta_range[0] + (delta_range[1] - delta_range[0]) * torch.rand(b, d, l, generator=g)
+    return dict(u=torch.randn(b, d, l, generator=g).to(dtype), delta=delta.to(dtype), A=A,
+                B=torch.randn(b, n, l, generator=g).to(dtype), C=torch.randn(b, n, l, generator=g).to(dtype),
+                D=torch.randn(d, generator=g), delta_bias=0.5 * torch.randn(d, generator=g))
+
+
+def rel_err(y: torch.Tensor, ref: torch.Tensor) -> float:
+    return ((y.double() - ref.double()).abs().max() / ref.double().abs().max().clamp_min(1e-30)).item()
+
+
+CASES = {
+    "mild": dict(),
+    "extreme_delta": dict(delta_range=(-20.0, 20.0)),
+    "huge_decay": dict(delta_range=(-20.0, 20.0), a_range=(1.0, 1e3)),
+    "tiny_decay": dict(delta_range=(-20.0, 20.0), a_range=(1e-6, 1e-2)),
+    "long": dict(l=300, d=4, delta_range=(-3.0, 3.0), a_range=(1e-2, 1e2)),
+    "l1": dict(l=1),
+    "small_n": dict(n=3, d=5, l=10),
+}
+
+
+def test_ref_matches_explicit_recurrence():
+    x = make_inputs(b=1, d=2, n=3, l=5)
+    dt = torch.nn.functional.softplus(x["delta"] + x["delta_bias"][:, None])
+    h = torch.zeros(2, 3)
+    for t in range(5):
+        h = torch.exp(dt[0, :, t, None] * x["A"]) * h + dt[0, :, t, None] * x["B"][0, None, :, t] * x["u"][0, :, t, None]
+        y = (h * x["C"][0, None, :, t]).sum(-1) + x["D"] * x["u"][0, :, t]
+        torch.testing.assert_close(scan.selective_scan_ref(**x)[0, :, t], y, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+@pytest.mark.parametrize("case", list(CASES))
+def test_impl_matches_ref(impl, case):
+    x = make_inputs(**CASES[case])
+    ref = scan.selective_scan_ref(**x)
+    y = scan.selective_scan(**x, impl=impl)
+    assert y.shape == ref.shape and y.dtype == torch.float32
+    assert torch.isfinite(y).all()
+    assert rel_err(y, ref) < 1e-5, rel_err(y, ref)
+
+
+@pytest.mark.parametrize("chunk", [1, 4, 36, 37, 64])
+def test_chunked_any_chunk_length(chunk):
+    x = make_inputs(l=37, delta_range=(-20.0, 20.0), a_range=(1e-3, 1e3))
+    ref = scan.selective_scan_ref(**x)
+    assert rel_err(scan.selective_scan_chunked(**x, chunk=chunk), ref) < 1e-5
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+def test_no_softplus_no_bias_no_D(impl):
+    x = make_inputs(delta_range=(0.0, 3.0))
+    x.update(delta_bias=None, D=None)
+    ref = scan.selective_scan_ref(**x, delta_softplus=False)
+    assert rel_err(scan.selective_scan(**x, delta_softplus=False, impl=impl), ref) < 1e-5
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_low_precision_inputs(impl, dtype):
+    x = make_inputs(dtype=dtype, l=50)
+    y = scan.selective_scan(**x, impl=impl)
+    assert y.dtype == dtype
+    # Reference on the same (rounded) inputs in fp32: the only extra error is the output rounding.
+    ref = scan.selective_scan_ref(**{k: v.float() for k, v in x.items()})
+    assert rel_err(y, ref) < 1e-2
+
+
+@pytest.mark.parametrize("impl", IMPLS + ["ref"])
+def test_non_contiguous_inputs(impl):
+    """The mixer passes transposed views: delta from (b, l, d), B and C as slices of x_proj's (b, l, 48)."""
+    b, d, n, l = 2, 8, 4, 23
+    x = make_inputs(b=b, d=d, n=n, l=l)
+    proj = torch.randn(b, l, 2 * n + 3)
+    delta_bld = torch.randn(b, l, d)
+    u_big = torch.randn(b, 2 * d, l)
+    nc = dict(u=u_big[:, ::2], delta=delta_bld.transpose(1, 2), A=x["A"].t().contiguous().t(),
+              B=proj[..., 3:3 + n].transpose(1, 2), C=proj[..., 3 + n:].transpose(1, 2),
+              D=torch.randn(2 * d)[::2], delta_bias=x["delta_bias"])
+    assert not any(t.is_contiguous() for k, t in nc.items() if k not in ("delta_bias",))
+    ref = scan.selective_scan_ref(**{k: v.contiguous() for k, v in nc.items()})
+    assert rel_err(scan.selective_scan(**nc, impl=impl), ref) < 1e-5
+
+
+def test_chunked_gradcheck_float64():
+    def check(chunk, fast_mode, **sizes):
+        x = make_inputs(**sizes, delta_range=(-3.0, 3.0), a_range=(0.1, 10.0), dtype=torch.float64)
+        names = list(x)
+
+        def fn(*a):
+            return scan.selective_scan_chunked(**dict(zip(names, a)), chunk=chunk)
+        args = [x[k].double().requires_grad_() for k in names]
+        assert torch.autograd.gradcheck(fn, args, fast_mode=fast_mode)
+
+    check(3, False, b=1, d=2, n=3, l=7)  # full Jacobian, 3 chunks (last one padded)
+    for chunk in (1, 4, 16):  # random projections: one step per chunk, several, a single chunk
+        check(chunk, True, b=2, d=3, n=4, l=10)
+
+
+@pytest.mark.parametrize("case", ["mild", "huge_decay", "long"])
+def test_chunked_gradients_match_ref(case):
+    x = make_inputs(**CASES[case])
+    leaves = {k: v.clone().requires_grad_() for k, v in x.items()}
+    w = torch.randn(x["u"].shape, generator=torch.Generator().manual_seed(1))
+    grads = []
+    for fn in (scan.selective_scan_ref, scan.selective_scan_chunked):
+        for t in leaves.values():
+            t.grad = None
+        (fn(**leaves) * w).sum().backward()
+        grads.append({k: t.grad.clone() for k, t in leaves.items()})
+    for k in leaves:
+        assert torch.isfinite(grads[1][k]).all(), k
+        assert rel_err(grads[1][k], grads[0][k]) < 1e-4, (k, rel_err(grads[1][k], grads[0][k]))
+
+
+def test_auto_uses_chunked_with_grad_then_grad_flows():
+    x = make_inputs()
+    u = x.pop("u").requires_grad_()
+    y = scan.selective_scan(u, **x)
+    y.sum().backward()
+    assert u.grad is not None and torch.isfinite(u.grad).all()
+
+
+class Spy:
+    def __init__(self, monkeypatch):
+        self.calls = []
+        for name in ("_scan_cuda", "_scan_numba", "selective_scan_chunked", "selective_scan_ref"):
+            monkeypatch.setattr(scan, name, self._wrap(name, getattr(scan, name)))
+
+    def _wrap(self, name, fn):
+        def wrapped(*a, **k):
+            self.calls.append(name)
+            return fn(*a, **k)
+        return wrapped
+
+
+def fake_mamba(calls):
+    def selective_scan_fn(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False,
+                          return_last_state=False):
+        assert delta.dtype == B.dtype == C.dtype == u.dtype
+        assert A.dtype == D.dtype == delta_bias.dtype == torch.float32
+        assert z is None and not return_last_state
+        calls.append("mamba")
+        return REF(u, delta, A, B, C, D, delta_bias, delta_softplus)
+    return selective_scan_fn
+
+
+def test_auto_dispatch(monkeypatch):
+    x = make_inputs(l=12)
+    spy = Spy(monkeypatch)
+    mamba_calls = []
+
+    # CPU, no grad -> numba (or chunked when numba is missing)
+    scan.selective_scan(**x)
+    assert spy.calls[-1] == ("_scan_numba" if HAS_NUMBA else "selective_scan_chunked")
+    # CPU, gradients needed -> chunked; parameters that require grad under no_grad -> numba again
+    params = {**x, "D": x["D"].clone().requires_grad_()}
+    scan.selective_scan(**params)
+    assert spy.calls[-1] == "selective_scan_chunked"
+    with torch.no_grad():
+        scan.selective_scan(**params)
+    assert spy.calls[-1] == ("_scan_numba" if HAS_NUMBA else "selective_scan_chunked")
+
+    # "CUDA" tensors: mamba_ssm when importable (argument casts checked by the fake), else chunked
+    monkeypatch.setattr(scan, "_is_cuda", lambda t: True)
+    monkeypatch.setattr(scan, "_mamba_fn", lambda: fake_mamba(mamba_calls))
+    xb = {**x, "u": x["u"].bfloat16(), "delta": x["delta"].double()}
+    y = scan.selective_scan(**xb)
+    assert spy.calls[-1] == "_scan_cuda" and mamba_calls == ["mamba"] and y.dtype == torch.bfloat16
+    y = scan.selective_scan(**params)  # with grad: still the CUDA kernel (it has a backward)
+    assert spy.calls[-1] == "_scan_cuda"
+    monkeypatch.setattr(scan, "_mamba_fn", lambda: None)
+    scan.selective_scan(**x)
+    assert spy.calls[-1] == "selective_scan_chunked"
+    with pytest.raises(ValueError, match="CPU"):
+        scan.selective_scan(**x, impl="numba")
+
+
+def test_explicit_impl_errors(monkeypatch):
+    x = make_inputs(l=5)
+    with pytest.raises(ValueError, match="unknown impl"):
+        scan.selective_scan(**x, impl="fast")
+    with pytest.raises(ValueError, match="CUDA"):
+        scan.selective_scan(**x, impl="cuda")
+    with pytest.raises(ValueError, match="autograd"):
+        scan.selective_scan(**{**x, "u": x["u"].requires_grad_()}, impl="numba")
+    with pytest.raises(ValueError, match="B must have shape"):
+        scan.selective_scan(**{**x, "B": x["B"][:, :3]})
+
+
+def test_cuda_impl_falls_back_when_mamba_missing(monkeypatch, caplog):
+    x = make_inputs(l=9)
+    monkeypatch.setattr(scan, "_is_cuda", lambda t: True)
+    monkeypatch.setattr(scan, "_mamba_fn", lambda: None)
+    monkeypatch.setitem(scan._state, "warned", set())
+    with caplog.at_level(logging.WARNING, logger=scan.__name__):
+        y = scan.selective_scan(**x, impl="cuda")
+    assert "mamba_ssm" in caplog.text
+    assert rel_err(y, scan.selective_scan_ref(**x)) < 1e-5
+
+
+def _reset_numba_state(monkeypatch):
+    monkeypatch.setitem(scan._state, "numba", None)
+    monkeypatch.setitem(scan._state, "numba_failed", False)
+    monkeypatch.setitem(scan._state, "warned", set())
+
+
+def test_fallback_when_numba_import_fails(monkeypatch, caplog):
+    _reset_numba_state(monkeypatch)
+    monkeypatch.setitem(sys.modules, "vmatcher_hloc.model._scan_numba", None)  # import -> ImportError
+    monkeypatch.delattr(sys.modules["vmatcher_hloc.model"], "_scan_numba", raising=False)
+    x = make_inputs(delta_range=(-20.0, 20.0), a_range=(1.0, 1e3))
+    spy = Spy(monkeypatch)
+    with caplog.at_level(logging.WARNING, logger=scan.__name__):
+        y1 = scan.selective_scan(**x, impl="numba")
+        y2 = scan.selective_scan(**x)
+    assert spy.calls == ["_scan_numba", "selective_scan_chunked", "selective_scan_chunked"]
+    assert caplog.text.count("numba is not importable") == 1  # warned once
+    ref = scan.selective_scan_ref(**x)
+    assert rel_err(y1, ref) < 1e-5 and rel_err(y2, ref) < 1e-5
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+def test_fallback_when_numba_kernel_fails(monkeypatch, caplog):
+    _reset_numba_state(monkeypatch)
+    from vmatcher_hloc.model import _scan_numba
+
+    calls = []
+
+    def broken(*a):
+        calls.append(1)
+        raise RuntimeError("Failed in nopython mode pipeline (step: nopython frontend)\nmore lines")
+
+    monkeypatch.setattr(_scan_numba, "scan_kernel", broken)
+    x = make_inputs()
+    with caplog.at_level(logging.WARNING, logger=scan.__name__):
+        ys = [scan.selective_scan(**x, impl="numba") for _ in range(2)]
+    assert len(calls) == 1  # not retried after the failure
+    assert caplog.text.count("numba kernel failed") == 1 and "more lines" not in caplog.text
+    ref = scan.selective_scan_ref(**x)
+    assert all(rel_err(y, ref) < 1e-5 for y in ys)
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+def test_numba_expf_accuracy():
+    import numpy as np
+    from numba import njit
+
+    from vmatcher_hloc.model._scan_numba import expf
+
+    @njit
+    def vexp(x):
+        out = np.empty_like(x)
+        for i in range(x.size):
+            out[i] = expf(x[i])
+        return out
+
+    x = np.concatenate([np.linspace(-87.3, 88.0, 200_001), [-87.4, -100.0, -1e6, -np.inf, 0.0]]).astype(np.float32)
+    y = vexp(x).astype(np.float64)
+    ex = np.exp(x.astype(np.float64))
+    normal = ex > 1.2e-38
+    assert np.max(np.abs(y[normal] - ex[normal]) / ex[normal]) < 3e-7
+    assert np.all(y[~normal] == 0.0) and y[-1] == 1.0

@@ -1,0 +1,92 @@
+"""Numba CPU kernel of the selective scan (inference only). Imported lazily by ``scan.py``.
+
+Importing this module requires numba; ``scan.py`` treats an ImportError (or a compile failure at the first
+call) as "numba unavailable" and falls back to the PyTorch path.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from llvmlite import ir
+from numba import njit, prange, types
+from numba.extending import intrinsic
+
+
+@intrinsic
+def _i32_as_f32(typingctx, x):  # noqa: ARG001 (numba intrinsic signature)
+    """Reinterpret the bits of an int32 as a float32 (to build 2**k without a libcall)."""
+    sig = types.float32(types.int32)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.FloatType())
+
+    return sig, codegen
+
+
+_F0 = np.float32(0.0)
+_LO = np.float32(-87.33654)  # below: exp(x) < FLT_MIN, flushed to 0 (the decay is complete)
+_HI = np.float32(88.0)  # above: clamped (only reached with A > 0, which VMatcher never has)
+MIN_DECAY_EXPONENT = np.float32(-40.0)  # as scan.MIN_DECAY_EXPONENT: avoids denormal products
+
+
+@njit(inline="always", fastmath=False, cache=True)
+def expf(x):
+    """float32 exp (Cephes expf, ~1 ulp) written branch-free so that LLVM vectorises the state loop.
+
+    numba has no vector exp without Intel SVML, and a scalar libm call per (b, d, t, s) costs ~2x the whole
+    kernel. exp(x) = 2**k * p(r) with k = round(x / ln2), r = x - k ln2 (two-constant Cody-Waite reduction).
+    """
+    xc = min(max(x, _LO), _HI)
+    k = math.floor(xc * np.float32(1.44269504088896341) + np.float32(0.5))
+    r = xc - k * np.float32(0.693359375)
+    r = r - k * np.float32(-2.12194440e-4)
+    p = np.float32(1.9875691500e-4)
+    p = p * r + np.float32(1.3981999507e-3)
+    p = p * r + np.float32(8.3334519073e-3)
+    p = p * r + np.float32(4.1665795894e-2)
+    p = p * r + np.float32(1.6666665459e-1)
+    p = p * r + np.float32(5.0000001201e-1)
+    p = p * (r * r) + r + np.float32(1.0)
+    y = p * _i32_as_f32((np.int32(k) + np.int32(127)) << np.int32(23))
+    return y if x >= _LO else _F0
+
+
+@njit(parallel=True, fastmath=False, cache=True, boundscheck=False)
+def scan_kernel(u, dt, A, Bt, Ct, D, out):
+    """out[b, d, t] = sum_s Ct[b, t, s] h_t[s] + D[d] u[b, d, t], h_t = exp(dt A) h_{t-1} + dt Bt u.
+
+    u, dt, out: (b, d, l) float32 C-contiguous (dt already softplus'd, bias included); A: (d, n);
+    Bt, Ct: (b, l, n) (time-major so that the per-step state loop reads contiguous memory); D: (d,).
+    One (b, d) row per prange task, its n states in a local array; everything float32.
+    """
+    nb, nd, nl = u.shape
+    ns = A.shape[1]
+    for i in prange(nb * nd):
+        b = i // nd
+        d = i - b * nd
+        a = A[d]
+        dd = D[d]
+        h = np.zeros(ns, np.float32)
+        tmp = np.empty(ns, np.float32)
+        for t in range(nl):
+            dtt = dt[b, d, t]
+            x = u[b, d, t]
+            dtx = dtt * x
+            bt = Bt[b, t]
+            ct = Ct[b, t]
+            for s in range(ns):  # vectorised over the states
+                hs = expf(max(dtt * a[s], MIN_DECAY_EXPONENT)) * h[s] + dtx * bt[s]
+                h[s] = hs
+                tmp[s] = ct[s] * hs
+            y = _F0
+            for s in range(ns):
+                y += tmp[s]
+            out[b, d, t] = y + dd * x
+
+
+def set_threads(n: int) -> None:
+    """Use ``n`` numba threads (clipped to the pool size)."""
+    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))

@@ -1,0 +1,342 @@
+"""Selective scan of the Mamba mixer (spec §5.4 step 7, §10.4), with interchangeable implementations.
+
+    Δ = softplus(delta + delta_bias);  h_t = exp(Δ_t A) h_{t-1} + Δ_t B_t u_t,  h_{-1} = 0;
+    y_t = Σ_s C_t[s] h_t[:, s] + D u_t.
+
+All math runs in fp32 (fp64 when ``u`` is fp64, for gradcheck); y is returned in ``u.dtype``.
+
+Implementations (``impl``):
+- ``"cuda"``: mamba_ssm's CUDA kernel (``selective_scan_fn``) for CUDA tensors, when importable.
+- ``"numba"``: a compiled CPU loop kernel (inference only), parallel over (batch, channel).
+- ``"chunked"``: pure PyTorch, differentiable (hand-written backward), stable for any decay. The sequence is
+  cut into chunks; the recurrence runs step by step inside all chunks at once (vectorised over chunks), and
+  chunk-end states are chained. Only decay factors exp(Δ A) <= 1 and their products are ever formed, so
+  nothing can overflow, unlike the cumsum closed form exp(S_t) Σ exp(-S_s) x_s, whose exp(-S) overflows on
+  large decays unless the chunks shrink.
+- ``"ref"``: the plain sequential loop (mamba's ``selective_scan_ref`` semantics), for tests.
+- ``"auto"``: cuda when possible; else chunked when autograd needs gradients; else numba; else chunked.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Callable, Optional
+
+import torch
+import torch.nn.functional as F
+
+Tensor = torch.Tensor
+IMPLS = ("auto", "cuda", "numba", "chunked", "ref")
+
+logger = logging.getLogger(__name__)
+
+_state: dict = {"numba": None, "numba_failed": False, "mamba": None, "mamba_failed": False, "warned": set()}
+
+
+def _warn_once(key: str, msg: str) -> None:
+    if key not in _state["warned"]:
+        _state["warned"].add(key)
+        logger.warning(msg)
+
+
+def _numba_module():
+    """The numba kernel module, or None when numba is missing or failed before (warned once)."""
+    if _state["numba_failed"]:
+        return None
+    if _state["numba"] is None:
+        try:
+            from . import _scan_numba
+        except ImportError as e:
+            _disable_numba(f"numba is not importable ({e})")
+            return None
+        _state["numba"] = _scan_numba
+    return _state["numba"]
+
+
+def _disable_numba(reason: str) -> None:
+    _state["numba_failed"] = True
+    _state["numba"] = None
+    _warn_once("numba", f"selective scan: {reason}; using the slower PyTorch 'chunked' scan instead")
+
+
+def _mamba_fn() -> Optional[Callable]:
+    """mamba_ssm's ``selective_scan_fn`` or None (import attempted once)."""
+    if _state["mamba"] is None and not _state["mamba_failed"]:
+        try:
+            from mamba_ssm.ops.selective_scan_interface import selective_scan_fn
+        except Exception:  # ImportError, or a broken CUDA extension raising at import
+            _state["mamba_failed"] = True
+        else:
+            _state["mamba"] = selective_scan_fn
+    return _state["mamba"]
+
+
+def _is_cuda(t: Tensor) -> bool:
+    return t.is_cuda
+
+
+def _needs_grad(*tensors: Optional[Tensor]) -> bool:
+    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
+
+
+def _check_shapes(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Optional[Tensor],
+                  delta_bias: Optional[Tensor]) -> None:
+    if u.dim() != 3:
+        raise ValueError(f"selective_scan: u must be (batch, d, l), got shape {tuple(u.shape)}")
+    b, d, l = u.shape
+    n = A.shape[-1] if A.dim() == 2 else -1
+    expected = {"delta": (delta, (b, d, l)), "A": (A, (d, n)), "B": (B, (b, n, l)), "C": (C, (b, n, l))}
+    if D is not None:
+        expected["D"] = (D, (d,))
+    if delta_bias is not None:
+        expected["delta_bias"] = (delta_bias, (d,))
+    for name, (t, shape) in expected.items():
+        if tuple(t.shape) != shape:
+            raise ValueError(f"selective_scan: {name} must have shape {shape} for u {tuple(u.shape)} "
+                             f"and A {tuple(A.shape)}, got {tuple(t.shape)}")
+
+
+def _compute_dtype(u: Tensor) -> torch.dtype:
+    return torch.float64 if u.dtype == torch.float64 else torch.float32
+
+
+def _delta(delta: Tensor, delta_bias: Optional[Tensor], delta_softplus: bool, dtype: torch.dtype) -> Tensor:
+    dt = delta.to(dtype)
+    if delta_bias is not None:
+        dt = dt + delta_bias.to(dtype)[:, None]
+    return F.softplus(dt) if delta_softplus else dt  # threshold 20, as mamba's kernel
+
+
+def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Optional[Tensor],
+                   delta_bias: Optional[Tensor] = None, delta_softplus: bool = True,
+                   impl: str = "auto") -> Tensor:
+    """Selective scan with variable B/C. Shapes: u, delta (b, d, l); A (d, n); B, C (b, n, l); D, delta_bias (d,).
+
+    Inputs may be any float dtype and non-contiguous; accumulation is fp32; returns (b, d, l) in u.dtype.
+    """
+    if impl not in IMPLS:
+        raise ValueError(f"selective_scan: unknown impl {impl!r}, expected one of {IMPLS}")
+    _check_shapes(u, delta, A, B, C, D, delta_bias)
+    args = (u, delta, A, B, C, D, delta_bias, delta_softplus)
+    grad = _needs_grad(u, delta, A, B, C, D, delta_bias)
+    cuda = _is_cuda(u)
+    if impl == "auto":
+        if cuda and _mamba_fn() is not None:
+            impl = "cuda"
+        elif grad or cuda:
+            impl = "chunked"
+        else:
+            impl = "numba" if _numba_module() is not None else "chunked"
+    if impl == "cuda":
+        if not cuda:
+            raise ValueError("selective_scan: impl='cuda' needs CUDA tensors")
+        fn = _mamba_fn()
+        if fn is not None:
+            return _scan_cuda(fn, *args)
+        _warn_once("mamba", "selective scan: mamba_ssm is not importable; using the PyTorch 'chunked' scan")
+        impl = "chunked"
+    if impl == "numba":
+        if cuda or grad:
+            raise ValueError("selective_scan: impl='numba' runs on CPU without autograd; use 'chunked' "
+                             "(or 'auto') for CUDA tensors or when gradients are needed")
+        out = _scan_numba(*args)
+        if out is not None:
+            return out
+        impl = "chunked"
+    if impl == "ref":
+        return selective_scan_ref(*args)
+    return selective_scan_chunked(*args)
+
+
+def selective_scan_ref(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Optional[Tensor],
+                       delta_bias: Optional[Tensor] = None, delta_softplus: bool = True) -> Tensor:
+    """Plain sequential loop over l (mamba's ``selective_scan_ref`` semantics): the test reference."""
+    dtype = _compute_dtype(u)
+    dt = _delta(delta, delta_bias, delta_softplus, dtype)
+    uf, Bf, Cf = u.to(dtype), B.to(dtype), C.to(dtype)
+    dA = torch.exp(dt[..., None] * A.to(dtype)[None, :, None, :])  # (b, d, l, n)
+    dBu = (dt * uf)[..., None] * Bf.transpose(1, 2)[:, None]  # (b, d, l, n)
+    h = uf.new_zeros(u.shape[0], u.shape[1], A.shape[1])
+    ys = []
+    for t in range(u.shape[2]):
+        h = dA[:, :, t] * h + dBu[:, :, t]
+        ys.append(torch.einsum("bdn,bn->bd", h, Cf[:, :, t]))
+    y = torch.stack(ys, -1) if ys else uf.clone()
+    if D is not None:
+        y = y + uf * D.to(dtype)[:, None]
+    return y.to(u.dtype)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# CUDA (mamba_ssm)
+
+
+def _scan_cuda(fn: Callable, u, delta, A, B, C, D, delta_bias, delta_softplus) -> Tensor:
+    # The kernel wants delta / variable B, C in u's dtype and fp32 A, D, delta_bias.
+    return fn(u, delta.to(u.dtype), A.float(), B.to(u.dtype), C.to(u.dtype),
+              D=None if D is None else D.float(), z=None,
+              delta_bias=None if delta_bias is None else delta_bias.float(),
+              delta_softplus=delta_softplus, return_last_state=False)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# numba (CPU inference)
+
+
+def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Optional[Tensor]:
+    """numba kernel; None when numba is unavailable or fails (warned once, then never retried)."""
+    mod = _numba_module()
+    if mod is None:
+        return None
+    with torch.no_grad():
+        b, d, l = u.shape
+        f32 = torch.float32
+        dt = _delta(delta, delta_bias, delta_softplus, f32).contiguous()  # vectorised softplus in torch
+        uf = u.to(f32).contiguous()
+        Bt = B.to(f32).transpose(1, 2).contiguous()  # (b, l, n): contiguous per time step
+        Ct = C.to(f32).transpose(1, 2).contiguous()
+        Af = A.to(f32).contiguous()
+        Df = D.to(f32).contiguous() if D is not None else uf.new_zeros(d)
+        out = torch.empty((b, d, l), dtype=f32)
+        try:
+            mod.set_threads(torch.get_num_threads())
+            mod.scan_kernel(uf.numpy(), dt.numpy(), Af.numpy(), Bt.numpy(), Ct.numpy(), Df.numpy(), out.numpy())
+        except Exception as e:  # typing/compilation/threading-layer errors: fall back for good
+            _disable_numba(f"the numba kernel failed ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})")
+            return None
+    return out.to(u.dtype)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# chunked PyTorch (differentiable)
+
+
+def _chunk_len(l: int) -> int:
+    # T steps inside the chunks plus l/T chunk-chaining steps: Python overhead is smallest at T ~ sqrt(l).
+    return max(1, math.ceil(math.sqrt(l)))
+
+
+def _to_chunks(x: Tensor, T: int, nc: int) -> Tensor:
+    """(b, k, l) -> zero-padded (T, b, nc, k) contiguous: step t of every chunk is one contiguous slab."""
+    x = F.pad(x, (0, nc * T - x.shape[-1]))
+    return x.view(x.shape[0], x.shape[1], nc, T).permute(3, 0, 2, 1).contiguous()
+
+
+def _scan_forward(a: Tensor, x: Tensor, P: Tensor) -> tuple[Tensor, Tensor]:
+    """All states of h_t = a_t h_{t-1} + x_t, h_{-1} = 0, laid out (T, b, nc, d, n).
+
+    P (b, nc, d, n) = product of a over each chunk. Returns (hs, H0) with H0 the state entering each chunk.
+    """
+    T, nc = a.shape[0], a.shape[2]
+    H0 = torch.zeros_like(x[0])
+    if nc > 1:
+        h = x[0]  # zero-initialised chunk-end states
+        for t in range(1, T):
+            h = torch.addcmul(x[t], a[t], h)
+        carry = H0[:, 0]
+        for c in range(1, nc):
+            carry = torch.addcmul(h[:, c - 1], P[:, c - 1], carry)
+            H0[:, c] = carry
+    hs = torch.empty_like(x)
+    h = H0
+    for t in range(T):
+        h = torch.addcmul(x[t], a[t], h, out=hs[t])
+    return hs, H0
+
+
+def _scan_backward(a: Tensor, x: Tensor, Q: Tensor) -> Tensor:
+    """All g_t = a_{t+1} g_{t+1} + x_t, g_L = 0 (the adjoint recurrence), laid out (T, b, nc, d, n).
+
+    Q (b, nc, d, n) = product of a over steps 1..T-1 of each chunk.
+    """
+    T, nc = a.shape[0], a.shape[2]
+    R = torch.zeros_like(x[0])  # what flows into step T-1 of each chunk from the next chunk
+    if nc > 1:
+        g = x[T - 1]  # chunk-start values with nothing flowing in
+        for t in range(T - 2, -1, -1):
+            g = torch.addcmul(x[t], a[t + 1], g)
+        start = g[:, nc - 1]
+        for c in range(nc - 2, -1, -1):
+            r = a[0, :, c + 1] * start
+            R[:, c] = r
+            start = torch.addcmul(g[:, c], Q[:, c], r)
+    gs = torch.empty_like(x)
+    g = torch.add(x[T - 1], R, out=gs[T - 1])
+    for t in range(T - 2, -1, -1):
+        g = torch.addcmul(x[t], a[t + 1], g, out=gs[t])
+    return gs
+
+
+# Decay exponents Δ·A are clamped at this value before exp (in the chunked and numba paths). A factor
+# exp(-40) = 4e-18 instead of a smaller one changes h by < 4e-18 |h_{t-1}|, far below fp32 resolution, and it
+# keeps the scan fast: torch.exp is ~100x slower on inputs below -87 (denormal/zero results) and products
+# with denormals are ~10x slower, which otherwise makes large decays (trained or random weights) crawl.
+MIN_DECAY_EXPONENT = -40.0
+
+
+def _decay(dt: Tensor, A: Tensor) -> Tensor:
+    """exp(max(dt ⊗ A, MIN_DECAY_EXPONENT)) for dt (..., d) and A (d, n) -> (..., d, n)."""
+    e = dt.unsqueeze(-1) * A
+    return e.clamp_(min=MIN_DECAY_EXPONENT).exp_()
+
+
+class _ChunkedScan(torch.autograd.Function):
+    """y_t = Σ_n C_t h_t on chunk-laid-out inputs: dt, u (T, b, nc, d); A (d, n); B, C (T, b, nc, n)."""
+
+    @staticmethod
+    def forward(ctx, dt: Tensor, u: Tensor, A: Tensor, B: Tensor, C: Tensor) -> Tensor:
+        a = _decay(dt, A)  # (T, b, nc, d, n), all <= 1 for A <= 0
+        x = (dt * u).unsqueeze(-1) * B.unsqueeze(-2)
+        P = _decay(dt.sum(0), A)
+        hs, H0 = _scan_forward(a, x, P)
+        del x
+        y = torch.matmul(hs, C.unsqueeze(-1)).squeeze(-1)
+        ctx.save_for_backward(dt, u, A, B, C, a, hs, H0)
+        return y
+
+    @staticmethod
+    def backward(ctx, gy: Tensor):
+        dt, u, A, B, C, a, hs, H0 = ctx.saved_tensors
+        need_dt, need_u, need_A, need_B, need_C = ctx.needs_input_grad
+        gy = gy.contiguous()
+        dC = torch.matmul(gy.unsqueeze(-2), hs).squeeze(-2) if need_C else None
+        if not (need_dt or need_u or need_A or need_B):
+            return None, None, None, None, dC
+        Q = _decay(dt[1:].sum(0), A)
+        gs = _scan_backward(a, gy.unsqueeze(-1) * C.unsqueeze(-2), Q)  # dL/dh_t
+        dB = torch.matmul((dt * u).unsqueeze(-2), gs).squeeze(-2) if need_B else None
+        gB = torch.matmul(gs, B.unsqueeze(-1)).squeeze(-1)  # Σ_n g B: gradient of Δ u
+        du = gB * dt if need_u else None
+        ddt = gB * u if need_dt else None
+        dA = None
+        if need_dt or need_A:
+            z = torch.empty_like(gs)  # dL/d(Δ A) = g_t h_{t-1} a_t
+            torch.mul(gs[1:], hs[:-1], out=z[1:])
+            torch.mul(gs[0], H0, out=z[0])
+            z.mul_(a)
+            if need_A:
+                dA = torch.einsum("tbcdn,tbcd->dn", z, dt)
+            if need_dt:
+                ddt = ddt + (z.mul_(A)).sum(-1)
+        return ddt, du, dA, dB, dC
+
+
+def selective_scan_chunked(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Optional[Tensor],
+                           delta_bias: Optional[Tensor] = None, delta_softplus: bool = True,
+                           chunk: Optional[int] = None) -> Tensor:
+    """Differentiable PyTorch scan, finite and accurate for any decay (see the module docstring)."""
+    b, d, l = u.shape
+    dtype = _compute_dtype(u)
+    uf = u.to(dtype)
+    if l == 0:
+        return u.clone()
+    T = chunk or _chunk_len(l)
+    nc = -(-l // T)
+    dt = _delta(delta, delta_bias, delta_softplus, dtype)  # zero-padded after softplus: a = 1, x = 0 there
+    y = _ChunkedScan.apply(_to_chunks(dt, T, nc), _to_chunks(uf, T, nc), A.to(dtype),
+                           _to_chunks(B.to(dtype), T, nc), _to_chunks(C.to(dtype), T, nc))
+    y = y.permute(1, 3, 2, 0).reshape(b, d, nc * T)[..., :l]
+    if D is not None:
+        y = y + uf * D.to(dtype)[:, None]
+    return y.to(u.dtype)
