@@ -50,7 +50,10 @@ def check_layout(features_path, matches_path, pairs, quantized):
             assert s.dtype == np.float32 and s.shape == (k.shape[0],), n
             assert not dict(fd[n].attrs) and not dict(k.attrs) and k.compression is None and k.chunks is None
             n_kps[n] = k.shape[0]
-        assert "db" in fd and isinstance(fd["db"], h5py.Group) and "sub dir" in fd["db"]  # '/' -> nested groups
+        for n in quantized:  # '/' in a name -> nested groups
+            parts = n.split("/")
+            for i in range(1, len(parts)):
+                assert isinstance(fd["/".join(parts[:i])], h5py.Group)
     matches = walk_h5(matches_path)
     expected = {f"{names_to_pair(a, b)}/{d}" for a, b in pairs
                 for d in ("keypoints0", "keypoints1", "scores", "matches0", "matching_scores0")}
