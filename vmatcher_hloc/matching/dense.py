@@ -169,11 +169,6 @@ class VMatcherDense(torch.nn.Module):
                                   opt=bool(self.conf.get("opt")), **overrides)
         self.net = self.matcher.net  # registered so that .to(device) / .eval() reach the network
 
-    def to(self, *args, **kwargs):
-        super().to(*args, **kwargs)
-        self.matcher.device = next(self.net.parameters()).device
-        return self
-
     @staticmethod
     def _gray(image: torch.Tensor) -> torch.Tensor:
         if image.shape[1] == 3:  # colour preprocessing: VMatcher is a grayscale model
@@ -183,6 +178,7 @@ class VMatcherDense(torch.nn.Module):
 
     @torch.no_grad()
     def forward(self, data: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        self.matcher.device = next(self.net.parameters()).device  # follows .to() on an enclosing hloc model
         image0, image1 = self._gray(data["image0"]), self._gray(data["image1"])
         pred = self.matcher.match_tensors(image1, image0)  # VMatcher image0 = hloc image1 (grid side)
         kpts0, kpts1, scores = pred["keypoints1"], pred["keypoints0"], pred["scores"]
