@@ -223,51 +223,6 @@ def _to_chunks(x: Tensor, T: int, nc: int) -> Tensor:
     return x.view(x.shape[0], x.shape[1], nc, T).permute(3, 0, 2, 1).contiguous()
 
 
-def _scan_forward(a: Tensor, x: Tensor, P: Tensor) -> tuple[Tensor, Tensor]:
-    """All states of h_t = a_t h_{t-1} + x_t, h_{-1} = 0, laid out (T, b, nc, d, n).
-
-    P (b, nc, d, n) = product of a over each chunk. Returns (hs, H0) with H0 the state entering each chunk.
-    """
-    T, nc = a.shape[0], a.shape[2]
-    H0 = torch.zeros_like(x[0])
-    if nc > 1:
-        h = x[0]  # zero-initialised chunk-end states
-        for t in range(1, T):
-            h = torch.addcmul(x[t], a[t], h)
-        carry = H0[:, 0]
-        for c in range(1, nc):
-            carry = torch.addcmul(h[:, c - 1], P[:, c - 1], carry)
-            H0[:, c] = carry
-    hs = torch.empty_like(x)
-    h = H0
-    for t in range(T):
-        h = torch.addcmul(x[t], a[t], h, out=hs[t])
-    return hs, H0
-
-
-def _scan_backward(a: Tensor, x: Tensor, Q: Tensor) -> Tensor:
-    """All g_t = a_{t+1} g_{t+1} + x_t, g_L = 0 (the adjoint recurrence), laid out (T, b, nc, d, n).
-
-    Q (b, nc, d, n) = product of a over steps 1..T-1 of each chunk.
-    """
-    T, nc = a.shape[0], a.shape[2]
-    R = torch.zeros_like(x[0])  # what flows into step T-1 of each chunk from the next chunk
-    if nc > 1:
-        g = x[T - 1]  # chunk-start values with nothing flowing in
-        for t in range(T - 2, -1, -1):
-            g = torch.addcmul(x[t], a[t + 1], g)
-        start = g[:, nc - 1]
-        for c in range(nc - 2, -1, -1):
-            r = a[0, :, c + 1] * start
-            R[:, c] = r
-            start = torch.addcmul(g[:, c], Q[:, c], r)
-    gs = torch.empty_like(x)
-    g = torch.add(x[T - 1], R, out=gs[T - 1])
-    for t in range(T - 2, -1, -1):
-        g = torch.addcmul(x[t], a[t + 1], g, out=gs[t])
-    return gs
-
-
 # Decay exponents Δ·A are clamped at this value before exp (in the chunked and numba paths). A factor
 # exp(-40) = 4e-18 instead of a smaller one changes h by < 4e-18 |h_{t-1}|, far below fp32 resolution, and it
 # keeps the scan fast: torch.exp is ~100x slower on inputs below -87 (denormal/zero results) and products
@@ -282,43 +237,87 @@ def _decay(dt: Tensor, A: Tensor) -> Tensor:
 
 
 class _ChunkedScan(torch.autograd.Function):
-    """y_t = Σ_n C_t h_t on chunk-laid-out inputs: dt, u (T, b, nc, d); A (d, n); B, C (T, b, nc, n)."""
+    """y_t = Σ_n C_t h_t on chunk-laid-out inputs: dt, u (T, b, nc, d); A (d, n); B, C (T, b, nc, n).
+
+    Step t of all nc chunks is one (b, nc, d, n) slab that stays in cache; the (T, b, nc, d, n) decay and
+    input tensors are never materialised (fresh 80 MB tensors cost more in page faults than the math).
+    Forward: (1) run every chunk from a zero state to get its end state, (2) chain the chunk-end states
+    with the chunk decays P = exp(A Σ Δ), (3) rerun every chunk from its true initial state, emitting y.
+    Backward runs the same scheme backwards on the adjoint g_t = dL/dh_t = C_t dy_t + a_{t+1} g_{t+1}.
+    Only the states hs (T, b, nc, d, n) are kept for the backward.
+    """
 
     @staticmethod
     def forward(ctx, dt: Tensor, u: Tensor, A: Tensor, B: Tensor, C: Tensor) -> Tensor:
-        a = _decay(dt, A)  # (T, b, nc, d, n), all <= 1 for A <= 0
-        x = (dt * u).unsqueeze(-1) * B.unsqueeze(-2)
-        P = _decay(dt.sum(0), A)
-        hs, H0 = _scan_forward(a, x, P)
-        del x
-        y = torch.matmul(hs, C.unsqueeze(-1)).squeeze(-1)
-        ctx.save_for_backward(dt, u, A, B, C, a, hs, H0)
-        return y
+        T, b, nc, d = dt.shape
+        dtu = dt * u
+        Bx, Cx = B.unsqueeze(-2), C.unsqueeze(-1)
+
+        def step(h: Tensor, t: int, out: Optional[Tensor] = None) -> Tensor:  # h_t from h_{t-1}
+            return torch.addcmul(dtu[t].unsqueeze(-1) * Bx[t], _decay(dt[t], A), h, out=out)
+
+        H0 = dt.new_zeros(b, nc, d, A.shape[1])  # state entering each chunk
+        if nc > 1:
+            h = H0
+            for t in range(T):
+                h = step(h, t)
+            P = _decay(dt.sum(0), A)
+            carry = H0[:, 0]
+            for c in range(1, nc):
+                carry = torch.addcmul(h[:, c - 1], P[:, c - 1], carry)
+                H0[:, c] = carry
+        save = any(ctx.needs_input_grad)
+        hs = dt.new_empty((T,) + H0.shape) if save else None
+        ys = []
+        h = H0
+        for t in range(T):
+            h = step(h, t, out=hs[t] if save else None)
+            ys.append(torch.matmul(h, Cx[t]))
+        ctx.save_for_backward(dt, u, A, B, C, hs, H0)
+        return torch.stack(ys).squeeze(-1)
 
     @staticmethod
     def backward(ctx, gy: Tensor):
-        dt, u, A, B, C, a, hs, H0 = ctx.saved_tensors
-        need_dt, need_u, need_A, need_B, need_C = ctx.needs_input_grad
+        dt, u, A, B, C, hs, H0 = ctx.saved_tensors
+        T, b, nc, d = dt.shape
         gy = gy.contiguous()
-        dC = torch.matmul(gy.unsqueeze(-2), hs).squeeze(-2) if need_C else None
-        if not (need_dt or need_u or need_A or need_B):
-            return None, None, None, None, dC
-        Q = _decay(dt[1:].sum(0), A)
-        gs = _scan_backward(a, gy.unsqueeze(-1) * C.unsqueeze(-2), Q)  # dL/dh_t
-        dB = torch.matmul((dt * u).unsqueeze(-2), gs).squeeze(-2) if need_B else None
-        gB = torch.matmul(gs, B.unsqueeze(-1)).squeeze(-1)  # Σ_n g B: gradient of Δ u
-        du = gB * dt if need_u else None
-        ddt = gB * u if need_dt else None
-        dA = None
-        if need_dt or need_A:
-            z = torch.empty_like(gs)  # dL/d(Δ A) = g_t h_{t-1} a_t
-            torch.mul(gs[1:], hs[:-1], out=z[1:])
-            torch.mul(gs[0], H0, out=z[0])
-            z.mul_(a)
-            if need_A:
-                dA = torch.einsum("tbcdn,tbcd->dn", z, dt)
-            if need_dt:
-                ddt = ddt + (z.mul_(A)).sum(-1)
+        dtu = dt * u
+        Cx = C.unsqueeze(-2)
+
+        def source(t: int) -> Tensor:  # dy_t ⊗ C_t
+            return gy[t].unsqueeze(-1) * Cx[t]
+
+        R = torch.zeros_like(H0)  # adjoint flowing into the last step of each chunk from the next chunk
+        if nc > 1:
+            g = source(T - 1)
+            for t in range(T - 2, -1, -1):
+                g = torch.addcmul(source(t), _decay(dt[t + 1], A), g)
+            Q = _decay(dt[1:].sum(0), A)  # decay over steps 1..T-1 of each chunk
+            a0 = _decay(dt[0], A)
+            start = g[:, nc - 1]
+            for c in range(nc - 2, -1, -1):
+                r = a0[:, c + 1] * start
+                R[:, c] = r
+                start = torch.addcmul(g[:, c], Q[:, c], r)
+        gB = torch.empty_like(dt)  # Σ_n g B: gradient of Δ u
+        gdecay = torch.empty_like(dt)  # Σ_n z A with z = dL/d(Δ A) = g_t h_{t-1} a_t
+        dB = torch.empty_like(B)
+        dC = torch.empty_like(C)
+        zdt = torch.zeros_like(H0)  # Σ_t z Δ, summed over (b, nc) at the end
+        a_next = None
+        for t in range(T - 1, -1, -1):
+            g = source(t).add_(R) if t == T - 1 else torch.addcmul(source(t), a_next, g)
+            a_t = _decay(dt[t], A)
+            z = torch.mul(g, hs[t - 1] if t > 0 else H0).mul_(a_t)
+            zdt.addcmul_(z, dt[t].unsqueeze(-1))
+            torch.sum(z.mul_(A), -1, out=gdecay[t])
+            torch.matmul(g, B[t].unsqueeze(-1), out=gB[t].unsqueeze(-1))
+            torch.matmul(dtu[t].unsqueeze(-2), g, out=dB[t].unsqueeze(-2))
+            torch.matmul(gy[t].unsqueeze(-2), hs[t], out=dC[t].unsqueeze(-2))
+            a_next = a_t
+        ddt = torch.addcmul(gdecay, gB, u)
+        du = gB * dt
+        dA = zdt.sum((0, 1))
         return ddt, du, dA, dB, dC
 
 
