@@ -76,17 +76,18 @@ class Matcher:
         return torch.channels_last if self.precision == "bf16" else torch.contiguous_format
 
     @torch.inference_mode()
-    def forward(self, image0: torch.Tensor, image1: torch.Tensor) -> dict[str, Any]:
-        """The raw reference outputs (spec §5.12) for (B, 1, H, W) tensors."""
+    def forward(self, image0: torch.Tensor, image1: torch.Tensor, return_conf_matrix: bool = True) -> dict[str, Any]:
+        """The raw reference outputs (spec §5.12) for (B, 1, H, W) tensors; ``return_conf_matrix=False``
+        leaves out ``conf_matrix`` and never builds it (same matches, far less memory)."""
         fmt = self._memory_format()
         image0 = image0.to(self.device, torch.float32).contiguous(memory_format=fmt)
         image1 = image1.to(self.device, torch.float32).contiguous(memory_format=fmt)
         with self.autocast():
-            return self.net(image0, image1)
+            return self.net(image0, image1, return_conf_matrix=return_conf_matrix)
 
     def match_tensors(self, image0: torch.Tensor, image1: torch.Tensor) -> dict[str, torch.Tensor]:
         """(1, 1, H, W) tensors in [0, 1] (H, W multiples of 8) -> keypoints in those tensors' pixels."""
-        out = self.forward(image0, image1)
+        out = self.forward(image0, image1, return_conf_matrix=False)
         return {"keypoints0": out["mkpts0_f"].float(), "keypoints1": out["mkpts1_f"].float(),
                 "scores": out["mconf"].float()}
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 from typing import Any, Callable
 
 import torch
+import torch.nn.functional as F
+from torch import nn
 
 Tensor = torch.Tensor
 GridSize = tuple[int, int]
@@ -39,3 +41,27 @@ def tokens_to_map(tokens: Tensor, hw: GridSize) -> Tensor:
 def map_to_tokens(feature_map: Tensor) -> Tensor:
     """(B, C, H, W) -> (B, H*W, C) row-major tokens."""
     return feature_map.flatten(2).transpose(1, 2)
+
+
+def _has_fused_conv() -> bool:
+    try:
+        return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+    except (AttributeError, RuntimeError):
+        return False
+
+
+_FUSED_CONV = _has_fused_conv()
+
+
+def conv_act(conv: nn.Conv2d, x: Tensor, act: str = "relu", slope: float = 0.01) -> Tensor:
+    """``act(conv(x))`` for ``act`` in relu / leaky_relu; one oneDNN kernel (conv with the activation as a
+    post-op: the same values, one pass less over the output) at CPU inference, plain ops otherwise."""
+    if _FUSED_CONV and x.device.type == "cpu" and not torch.is_grad_enabled() and conv.padding_mode == "zeros":
+        dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
+        if dtype in (torch.float32, torch.bfloat16):
+            bias = conv.bias.to(dtype) if conv.bias is not None else None
+            return torch.ops.mkldnn._convolution_pointwise(
+                x.to(dtype), conv.weight.to(dtype), bias, conv.padding, conv.stride, conv.dilation, conv.groups,
+                act, [slope] if act == "leaky_relu" else [], "")
+    y = conv(x)
+    return F.relu(y) if act == "relu" else F.leaky_relu(y, slope)

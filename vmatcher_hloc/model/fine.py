@@ -8,7 +8,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import FineMatchingConfig
-from .common import GridSize, map_pair, tokens_to_map
+from .backbone import fuse_conv_bn
+from .common import GridSize, conv_act, map_pair, tokens_to_map
 
 
 def conv1x1(cin: int, cout: int) -> nn.Conv2d:
@@ -41,6 +42,44 @@ def gather_windows(feature_map: torch.Tensor, b_ids: torch.Tensor, cell_ids: tor
     return windows.reshape(len(cell_ids), size * size, -1)
 
 
+def upsampled_windows(half: torch.Tensor, b_ids: torch.Tensor, cell_ids: torch.Tensor, grid_w: int,
+                      size: int, stride: int, pad: int) -> torch.Tensor:
+    """``gather_windows(up2(half), ...)`` without the full-resolution map (``half`` (B, C, H/2, W/2)).
+
+    Each window only sees a few half-resolution pixels (6 x 6 for the 8 x 8 and padded 10 x 10 windows at
+    stride 8): gather those patches and apply up2 to them as two small interpolation matrices, built
+    with ``F.interpolate``'s rule (align_corners=False: src = (dst + 0.5) / 2 - 0.5 clamped at 0, the upper
+    neighbour clamped at the edge); pixels in the zero padding get all-zero weights.
+    """
+    _, _, height, width = half.shape
+    first = torch.div(cell_ids, grid_w, rounding_mode="floor") * stride - pad  # window's first row/col
+    first = torch.stack([first, (cell_ids % grid_w) * stride - pad])  # (2, M): rows, cols
+    base = torch.div(first - 1, 2, rounding_mode="floor")  # first half-resolution pixel a window needs
+    n = (size + 2) // 2 + 1
+    full = first[..., None] + torch.arange(size, device=half.device)  # (2, M, size) output pixels
+    src = ((full + 0.5) * 0.5 - 0.5).clamp(min=0)
+    lo = src.floor()
+    frac = src - lo
+    limit = torch.tensor([height - 1, width - 1], device=half.device)[:, None, None]
+    hi = torch.minimum(lo + 1, limit)
+    inside = ((full >= 0) & (full < 2 * (limit + 1))).to(frac.dtype)  # not in the zero padding
+    weights = half.new_zeros(2, len(cell_ids), size, n, dtype=frac.dtype)
+    weights.scatter_add_(3, (lo.long() - base[..., None])[..., None], ((1 - frac) * inside)[..., None])
+    weights.scatter_add_(3, (hi.long() - base[..., None])[..., None], (frac * inside)[..., None])
+    idx = torch.minimum((base[..., None] + torch.arange(n, device=half.device)).clamp(min=0), limit)
+    patches = half.permute(0, 2, 3, 1)[b_ids[:, None, None], idx[0][:, :, None], idx[1][:, None, :]]
+    windows = torch.einsum("mpi,mijc,mqj->mpqc", weights[0], patches, weights[1])
+    return windows.reshape(len(cell_ids), size * size, -1)
+
+
+def conv_bn_leaky_conv(seq: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``layer*_outconv2``: conv3x3 -> BN -> LeakyReLU -> conv3x3 (the BN folded into the first conv and
+    the activation fused with it after :meth:`FinePreprocess.fuse`)."""
+    if isinstance(seq[1], nn.Identity):
+        return seq[3](conv_act(seq[0], x, "leaky_relu", seq[2].negative_slope))
+    return seq(x)
+
+
 class FinePreprocess(nn.Module):
     """Fuses coarse (1/8), 1/4 and 1/2 backbone maps into a full-resolution 64-channel map per image."""
 
@@ -57,10 +96,15 @@ class FinePreprocess(nn.Module):
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
-    def fine_map(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor) -> torch.Tensor:
+    def half_map(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor) -> torch.Tensor:
+        """The fine map before its last up2: (B, 64, H/2, W/2)."""
         c = _up2(self.layer3_outconv(feat_c))
-        x2 = _up2(self.layer2_outconv2(self.layer2_outconv(feats_x2) + c))
-        return _up2(self.layer1_outconv2(self.layer1_outconv(feats_x1) + x2))
+        x2 = _up2(conv_bn_leaky_conv(self.layer2_outconv2, self.layer2_outconv(feats_x2) + c))
+        return conv_bn_leaky_conv(self.layer1_outconv2, self.layer1_outconv(feats_x1) + x2)
+
+    def fine_map(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor) -> torch.Tensor:
+        """The full-resolution fine map (B, 64, H, W) (the windows are taken without building it)."""
+        return _up2(self.half_map(feat_c, feats_x2, feats_x1))
 
     def forward(self, feat_c0: torch.Tensor, feat_c1: torch.Tensor, feats_x2: tuple, feats_x1: tuple,
                 hw0_c: GridSize, hw1_c: GridSize, b_ids: torch.Tensor, i_ids: torch.Tensor,
@@ -71,12 +115,19 @@ class FinePreprocess(nn.Module):
         if len(b_ids) == 0:
             empty = feat_c0.new_empty(0, w * w, channels)
             return empty, empty.clone()
-        fine0, fine1 = map_pair(self.fine_map, (tokens_to_map(feat_c0, hw0_c), feats_x2[0], feats_x1[0]),
+        half0, half1 = map_pair(self.half_map, (tokens_to_map(feat_c0, hw0_c), feats_x2[0], feats_x1[0]),
                                 (tokens_to_map(feat_c1, hw1_c), feats_x2[1], feats_x1[1]))
-        stride = fine0.shape[2] // hw0_c[0]
-        win0 = gather_windows(fine0, b_ids, i_ids, hw0_c[1], w, stride, pad=0)
-        win1 = gather_windows(fine1, b_ids, j_ids, hw1_c[1], w + 2, stride, pad=1)
+        stride = 2 * half0.shape[2] // hw0_c[0]
+        win0 = upsampled_windows(half0, b_ids, i_ids, hw0_c[1], w, stride, pad=0)
+        win1 = upsampled_windows(half1, b_ids, j_ids, hw1_c[1], w + 2, stride, pad=1)
         return win0, win1
+
+    def fuse(self) -> None:
+        """Fold the two BNs into the convs before them (inference only)."""
+        assert not self.training, "BN fusion needs eval mode"
+        for seq in (self.layer2_outconv2, self.layer1_outconv2):
+            if not isinstance(seq[1], nn.Identity):
+                seq[0], seq[1] = fuse_conv_bn(seq[0], seq[1]), nn.Identity()
 
 
 def _pixel_offsets(window: int, device: torch.device) -> torch.Tensor:

@@ -77,16 +77,18 @@ class VMatcher(nn.Module):
         return win0, win1
 
     def forward(self, image0: torch.Tensor, image1: torch.Tensor, scale0: torch.Tensor | None = None,
-                scale1: torch.Tensor | None = None) -> dict:
+                scale1: torch.Tensor | None = None, return_conf_matrix: bool = True) -> dict:
         """Match a batch of image pairs (B, 1, H, W) in [0, 1]; H, W multiples of 8 (sizes may differ).
 
         ``scale0``/``scale1`` (B, 2) map keypoints to original pixels as upstream (x * scale).
         Final matches: ``mkpts0_f``, ``mkpts1_f`` (M, 2, x/y), ``mconf`` (M,), batch index ``m_bids``.
+        ``return_conf_matrix=False`` skips the (B, L, S) ``conf_matrix`` (blockwise coarse matching, same
+        matches; what inference uses).
         """
         data = self.encode(image0, image1)
         feat_c0, feat_c1 = data.pop("feat_c0"), data.pop("feat_c1")
         data.update(self.coarse_matching(feat_c0, feat_c1, data["hw0_i"], data["hw0_c"], data["hw1_c"],
-                                         scale0, scale1))
+                                         scale0, scale1, return_conf_matrix))
         data["feat_c0"], data["feat_c1"] = feat_c0, feat_c1
         win0, win1 = self.fine_windows(data, data["b_ids"], data["i_ids"], data["j_ids"])
         for key in ("feat_c0", "feat_c1", "feats_x2", "feats_x1"):
@@ -102,7 +104,8 @@ class VMatcher(nn.Module):
         return data
 
     def fuse(self) -> "VMatcher":
-        """Fold the backbone BNs into their convs for inference (exact up to rounding)."""
+        """Fold the backbone and fine-preprocess BNs into their convs for inference (exact up to rounding)."""
         self.eval()
         self.backbone.fuse()
+        self.fine_preprocess.fuse()
         return self
