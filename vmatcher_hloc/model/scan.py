@@ -159,9 +159,10 @@ def selective_scan_ref(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor
     dBu = (dt * uf)[..., None] * Bf.transpose(1, 2)[:, None]  # (b, d, l, n)
     h = uf.new_zeros(u.shape[0], u.shape[1], A.shape[1])
     ys = []
-    for t in range(u.shape[2]):
-        h = dA[:, :, t] * h + dBu[:, :, t]
-        ys.append(torch.einsum("bdn,bn->bd", h, Cf[:, :, t]))
+    # unbind, not indexing: one backward node per tensor instead of a zero-filled full gradient per step
+    for dA_t, dBu_t, C_t in zip(dA.unbind(2), dBu.unbind(2), Cf.unbind(2)):
+        h = dA_t * h + dBu_t
+        ys.append(torch.einsum("bdn,bn->bd", h, C_t))
     y = torch.stack(ys, -1) if ys else uf.clone()
     if D is not None:
         y = y + uf * D.to(dtype)[:, None]
