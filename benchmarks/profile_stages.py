@@ -90,18 +90,18 @@ class StageLabels:
 
 def profile_forward(matcher, image0: torch.Tensor, image1: torch.Tensor, runs: int = 3) -> dict[str, float]:
     """ms per forward of each stage (profiler) and of the whole forward ('total', timed without profiler)."""
-    matcher.forward(image0, image1)  # warm-up
+    matcher.forward(image0, image1, return_conf_matrix=False)  # warm-up
     walls = []
     for _ in range(runs):
         start = time.perf_counter()
-        out = matcher.forward(image0, image1)
+        out = matcher.forward(image0, image1, return_conf_matrix=False)
         walls.append(time.perf_counter() - start)
     labels = StageLabels(matcher.net)
     try:
         with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
             for _ in range(runs):
                 with torch.profiler.record_function("forward"):
-                    matcher.forward(image0, image1)
+                    matcher.forward(image0, image1, return_conf_matrix=False)
     finally:
         labels.remove()
     totals = {e.key: e.cpu_time_total / 1e3 / runs for e in prof.key_averages() if e.key in STAGES + ("forward",)}

@@ -13,8 +13,21 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import MambaConfig
-from .common import GridSize, map_pair
+from .common import _FUSED_CONV, GridSize, channels_first, map_pair
 from .scan import selective_scan
+
+
+def depthwise_conv_silu(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """SiLU(depthwise 'same' conv1d) of (B, C, L) with a (C, 1, k) weight, no bias; one oneDNN kernel
+    (conv with the SiLU post-op) at CPU inference."""
+    if _FUSED_CONV and x.device.type == "cpu" and not torch.is_grad_enabled():
+        dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
+        if dtype in (torch.float32, torch.bfloat16):
+            pad = [0, weight.shape[-1] // 2]
+            return torch.ops.mkldnn._convolution_pointwise(
+                x.to(dtype).unsqueeze(2), weight.to(dtype).unsqueeze(2), None, pad, [1, 1], [1, 1],
+                weight.shape[0], "swish", [], "").squeeze(2)
+    return F.silu(F.conv1d(x, weight, padding=weight.shape[-1] // 2, groups=weight.shape[0]))
 
 
 class MambaVisionMixer(nn.Module):
@@ -48,28 +61,32 @@ class MambaVisionMixer(nn.Module):
         return proj
 
     def _branch(self, xz: torch.Tensor, suffix: str) -> torch.Tensor:
-        """One scan direction on (B, d_inner, L) channel-first activations -> (B, d_inner, L)."""
-        x, z = xz.chunk(2, dim=1)  # x = channels 0..127, z = 128..255
-        conv_x, conv_z = getattr(self, f"conv1d_x{suffix}"), getattr(self, f"conv1d_z{suffix}")
-        x, z = F.silu(conv_x(x)), F.silu(conv_z(z))
+        """One scan direction on (B, d_inner, L) channel-first activations -> (B, d_inner, L).
+
+        Channel-first throughout (the scan's layout): the projections are ``W @ x`` products, so nothing
+        is transposed here.
+        """
+        # conv1d_x on channels 0..127 and conv1d_z on 128..255: one depthwise conv over both halves
+        weight = torch.cat([getattr(self, f"conv1d_x{suffix}").weight, getattr(self, f"conv1d_z{suffix}").weight])
+        x, z = depthwise_conv_silu(xz, weight).chunk(2, dim=1)
         x_proj, dt_proj = getattr(self, f"x_proj{suffix}"), getattr(self, f"dt_proj{suffix}")
         n, rank = self.cfg.d_state, self.cfg.dt_rank
-        dt_low, B, C = x_proj(x.transpose(1, 2)).split([rank, n, n], dim=-1)
-        dt = dt_proj(dt_low)  # includes the bias; the scan adds it again as delta_bias (quirk)
+        dt_low, B, C = torch.matmul(x_proj.weight, x).split([rank, n, n], dim=1)
+        dt = torch.matmul(dt_proj.weight, dt_low)
         A = -torch.exp(getattr(self, f"A_log{suffix}").float())
-        y = selective_scan(x, dt.transpose(1, 2), A, B.transpose(1, 2), C.transpose(1, 2),
-                           getattr(self, f"D{suffix}").float(), delta_bias=dt_proj.bias.float(),
-                           delta_softplus=True)
-        return torch.cat([y, z], dim=1)  # concat, not gate, of the SiLU(conv(z)) branch (MambaVision)
+        # dt_proj's bias is added by dt_proj and again by the scan as delta_bias (quirk): twice, in the scan
+        y = selective_scan(x, dt, A, B, C, getattr(self, f"D{suffix}").float(),
+                           delta_bias=2 * dt_proj.bias.float(), delta_softplus=True)
+        return torch.cat([y.to(z.dtype), z], dim=1)  # concat, not gate, of SiLU(conv(z)) (MambaVision)
 
     def forward_single(self, u: torch.Tensor) -> torch.Tensor:
-        xz = self.in_proj(u).transpose(1, 2)
+        xz = channels_first(self.in_proj(u))
         y = self._branch(xz, "")
         if self.cfg.bidirectional:
             y = y + self._branch(xz.flip(-1), "_b").flip(-1)
             if self.cfg.divide_output:
                 y = y / 2
-        return self.out_proj(y.transpose(1, 2))
+        return torch.matmul(y.transpose(1, 2), self.out_proj.weight.t())
 
     def forward(self, x0: torch.Tensor, x1: torch.Tensor, hw0: GridSize, hw1: GridSize):
         return map_pair(self.forward_single, x0, x1)
