@@ -1,4 +1,4 @@
-"""Selective scan: every implementation against the sequential reference loop, gradients, dispatch, fallback."""
+"""Selective scan: all implementations against the reference loop; gradients, dispatch, fallback."""
 
 from __future__ import annotations
 
@@ -48,7 +48,8 @@ def test_ref_matches_explicit_recurrence():
     dt = torch.nn.functional.softplus(x["delta"] + x["delta_bias"][:, None])
     h = torch.zeros(2, 3)
     for t in range(5):
-        h = torch.exp(dt[0, :, t, None] * x["A"]) * h + dt[0, :, t, None] * x["B"][0, None, :, t] * x["u"][0, :, t, None]
+        dt_t, u_t = dt[0, :, t, None], x["u"][0, :, t, None]
+        h = torch.exp(dt_t * x["A"]) * h + dt_t * x["B"][0, None, :, t] * u_t
         y = (h * x["C"][0, None, :, t]).sum(-1) + x["D"] * x["u"][0, :, t]
         torch.testing.assert_close(scan.selective_scan_ref(**x)[0, :, t], y, rtol=1e-5, atol=1e-6)
 
@@ -279,7 +280,8 @@ def test_numba_expf_accuracy():
             out[i] = expf(x[i])
         return out
 
-    x = np.concatenate([np.linspace(-87.3, 88.0, 200_001), [-87.4, -100.0, -1e6, -np.inf, 0.0]]).astype(np.float32)
+    x = np.concatenate([np.linspace(-87.3, 88.0, 200_001), [-87.4, -100.0, -1e6, -np.inf, 0.0]])
+    x = x.astype(np.float32)
     y = vexp(x).astype(np.float64)
     ex = np.exp(x.astype(np.float64))
     normal = ex > 1.2e-38

@@ -9,10 +9,10 @@ Implementations (``impl``):
 - ``"cuda"``: mamba_ssm's CUDA kernel (``selective_scan_fn``) for CUDA tensors, when importable.
 - ``"numba"``: a compiled CPU loop kernel (inference only), parallel over (batch, channel).
 - ``"chunked"``: pure PyTorch, differentiable (hand-written backward), stable for any decay. The sequence is
-  cut into chunks; the recurrence runs step by step inside all chunks at once (vectorised over chunks), and
-  chunk-end states are chained. Only decay factors exp(Δ A) <= 1 and their products are ever formed, so
-  nothing can overflow, unlike the cumsum closed form exp(S_t) Σ exp(-S_s) x_s, whose exp(-S) overflows on
-  large decays unless the chunks shrink.
+  cut into ~sqrt(l) chunks; the recurrence runs step by step inside all chunks at once (vectorised over
+  chunks), and chunk-end states are chained. Only decay factors exp(Δ A) <= 1 (A <= 0) and their products
+  are formed, so nothing can overflow, unlike the cumsum closed form exp(S_t) Σ exp(-S_s) x_s, whose exp(-S)
+  overflows on large decays unless the chunks shrink; precision is that of the sequential loop.
 - ``"ref"``: the plain sequential loop (mamba's ``selective_scan_ref`` semantics), for tests.
 - ``"auto"``: cuda when possible; else chunked when autograd needs gradients; else numba; else chunked.
 """
@@ -47,8 +47,8 @@ def _numba_module():
     if _state["numba"] is None:
         try:
             from . import _scan_numba
-        except ImportError as e:
-            _disable_numba(f"numba is not importable ({e})")
+        except Exception as e:  # ImportError; a broken numba/llvmlite install can raise others
+            _disable_numba(f"numba is not importable ({type(e).__name__}: {e})")
             return None
         _state["numba"] = _scan_numba
     return _state["numba"]
@@ -111,9 +111,10 @@ def _delta(delta: Tensor, delta_bias: Optional[Tensor], delta_softplus: bool, dt
 def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Optional[Tensor],
                    delta_bias: Optional[Tensor] = None, delta_softplus: bool = True,
                    impl: str = "auto") -> Tensor:
-    """Selective scan with variable B/C. Shapes: u, delta (b, d, l); A (d, n); B, C (b, n, l); D, delta_bias (d,).
+    """Selective scan with variable B/C (shared across channels).
 
-    Inputs may be any float dtype and non-contiguous; accumulation is fp32; returns (b, d, l) in u.dtype.
+    Shapes: u, delta (b, d, l); A (d, n); B, C (b, n, l); D, delta_bias (d,). Inputs may be any float dtype
+    and non-contiguous; accumulation is fp32; returns (b, d, l) in u.dtype. ``impl``: see the module docstring.
     """
     if impl not in IMPLS:
         raise ValueError(f"selective_scan: unknown impl {impl!r}, expected one of {IMPLS}")
@@ -202,9 +203,11 @@ def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Optional[Te
         out = torch.empty((b, d, l), dtype=f32)
         try:
             mod.set_threads(torch.get_num_threads())
-            mod.scan_kernel(uf.numpy(), dt.numpy(), Af.numpy(), Bt.numpy(), Ct.numpy(), Df.numpy(), out.numpy())
+            mod.scan_kernel(uf.numpy(), dt.numpy(), Af.numpy(), Bt.numpy(), Ct.numpy(), Df.numpy(),
+                            out.numpy())
         except Exception as e:  # typing/compilation/threading-layer errors: fall back for good
-            _disable_numba(f"the numba kernel failed ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})")
+            first_line = str(e).splitlines()[0] if str(e) else ""
+            _disable_numba(f"the numba kernel failed ({type(e).__name__}: {first_line})")
             return None
     return out.to(u.dtype)
 
