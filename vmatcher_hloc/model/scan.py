@@ -114,7 +114,7 @@ def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D:
     """Selective scan with variable B/C (shared across channels).
 
     Shapes: u, delta (b, d, l); A (d, n); B, C (b, n, l); D, delta_bias (d,). Inputs may be any float dtype
-    and non-contiguous; accumulation is fp32; returns (b, d, l) in u.dtype. ``impl``: see the module docstring.
+    and non-contiguous; accumulation is fp32; returns (b, d, l) in u.dtype. ``impl``: see the module doc.
     """
     if impl not in IMPLS:
         raise ValueError(f"selective_scan: unknown impl {impl!r}, expected one of {IMPLS}")
