@@ -25,6 +25,7 @@ from typing import Callable, Optional
 
 import torch
 import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
 
 Tensor = torch.Tensor
 IMPLS = ("auto", "cuda", "numba", "chunked", "ref")
@@ -281,6 +282,7 @@ class _ChunkedScan(torch.autograd.Function):
         return torch.stack(ys).squeeze(-1)
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, gy: Tensor):
         dt, u, A, B, C, hs, H0 = ctx.saved_tensors
         T, b, nc, d = dt.shape
