@@ -1,0 +1,157 @@
+"""Acceptance figures for the shipped (trained-here) VMatcher-T weights.
+
+1. Held-out real photos (scenes never used in training, see ``data.holdout`` in the training config) under
+   random homographies: corner-error AUC@3/5/10 px of RANSAC homographies from VMatcher matches vs OpenCV
+   SIFT (ratio test 0.8), both with the same estimator (OpenCV RANSAC, 3 px).
+2. Middlebury motorcycle (scikit-image): fraction of VMatcher matches within 1/3 px (and 1 px) of the
+   ground-truth disparity (x_right = x_left - d, y_right = y_left), SIFT for reference.
+
+    python benchmarks/bench_homography.py [--weights PATH] [--pairs 100] [--size 256] [--output out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from vmatcher_hloc.train.datasets import HomographyConfig, HomographyDataset
+from vmatcher_hloc.train.evaluation import corner_error, estimate_homography, pose_auc
+from vmatcher_hloc.train.trainer import load_config, split_sources
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def sift_matches(im0: np.ndarray, im1: np.ndarray, ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
+    sift = cv2.SIFT_create()
+    k0, d0 = sift.detectAndCompute(im0, None)
+    k1, d1 = sift.detectAndCompute(im1, None)
+    if d0 is None or d1 is None or len(k0) < 2 or len(k1) < 2:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
+    good = [m for m, n in (p for p in pairs if len(p) == 2) if m.distance < ratio * n.distance]
+    p0 = np.array([k0[m.queryIdx].pt for m in good]).reshape(-1, 2)
+    p1 = np.array([k1[m.trainIdx].pt for m in good]).reshape(-1, 2)
+    return p0, p1
+
+
+def to_uint8(x: torch.Tensor) -> np.ndarray:
+    return (x.squeeze().numpy() * 255).round().clip(0, 255).astype(np.uint8)
+
+
+def vmatcher_matches(matcher, im0: torch.Tensor, im1: torch.Tensor):
+    out = matcher.match_tensors(im0[None], im1[None])
+    return out["keypoints0"].cpu().numpy(), out["keypoints1"].cpu().numpy(), out["scores"].cpu().numpy()
+
+
+def homography_benchmark(matcher, config: str, pairs: int, size: int, seed: int, estimator: str) -> dict:
+    cfg = load_config(ROOT / config)
+    _, val = split_sources(cfg.data, ROOT)
+    hcfg = HomographyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.data.homography.items()})
+    hcfg.size = (size, size)
+    ds = HomographyDataset(val, hcfg, length=pairs, seed=seed)
+    errs = {"vmatcher": [], "sift": []}
+    nm = {"vmatcher": [], "sift": []}
+    times = {"vmatcher": 0.0, "sift": 0.0}
+    for i in range(len(ds)):
+        s = ds[i]
+        H_gt = s["H_0to1"].double().numpy()
+        t = time.perf_counter()
+        k0, k1, sc = vmatcher_matches(matcher, s["image0"], s["image1"])
+        times["vmatcher"] += time.perf_counter() - t
+        errs["vmatcher"].append(corner_error(estimate_homography(k0, k1, sc, 3.0, 1024, estimator), H_gt, (size, size)))
+        nm["vmatcher"].append(len(k0))
+        t = time.perf_counter()
+        p0, p1 = sift_matches(to_uint8(s["image0"]), to_uint8(s["image1"]))
+        times["sift"] += time.perf_counter() - t
+        errs["sift"].append(corner_error(estimate_homography(p0, p1, None, 3.0, 10**9, estimator), H_gt, (size, size)))
+        nm["sift"].append(len(p0))
+    res = {"pairs": len(ds), "size": size, "seed": seed, "estimator": estimator, "images": sorted(val)}
+    for k in errs:
+        auc = pose_auc(errs[k], (3, 5, 10))
+        res[k] = {"auc@3": auc[0], "auc@5": auc[1], "auc@10": auc[2],
+                  "median_corner_error": float(np.median(errs[k])), "mean_matches": float(np.mean(nm[k])),
+                  "seconds_per_pair": times[k] / len(ds)}
+    return res
+
+
+def _bilinear(disp: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    h, w = disp.shape
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    ok = (x0 >= 0) & (y0 >= 0) & (x0 + 1 < w) & (y0 + 1 < h)
+    out = np.full(len(x), np.inf)
+    x0, y0, fx, fy = x0[ok], y0[ok], x[ok] - x0[ok], y[ok] - y0[ok]
+    out[ok] = (disp[y0, x0] * (1 - fx) * (1 - fy) + disp[y0, x0 + 1] * fx * (1 - fy)
+               + disp[y0 + 1, x0] * (1 - fx) * fy + disp[y0 + 1, x0 + 1] * fx * fy)
+    return out
+
+
+def _disparity_stats(k0: np.ndarray, k1: np.ndarray, disp: np.ndarray) -> dict:
+    d = _bilinear(disp, k0[:, 0], k0[:, 1])
+    valid = np.isfinite(d)
+    err = np.linalg.norm(k1[valid] - np.stack([k0[valid, 0] - d[valid], k0[valid, 1]], 1), axis=1)
+    return {"matches": int(len(k0)), "with_gt": int(valid.sum()),
+            "within_1/3px": float((err < 1 / 3).mean()) if len(err) else 0.0,
+            "within_1px": float((err < 1).mean()) if len(err) else 0.0,
+            "median_error": float(np.median(err)) if len(err) else float("inf")}
+
+
+def motorcycle_benchmark(matcher) -> dict:
+    import skimage.data
+
+    left, right, disp = skimage.data.stereo_motorcycle()
+    h, w = left.shape[0] // 8 * 8, left.shape[1] // 8 * 8  # crop (no resize: the GT stays valid)
+    g0 = cv2.cvtColor(left[:h, :w], cv2.COLOR_RGB2GRAY)
+    g1 = cv2.cvtColor(right[:h, :w], cv2.COLOR_RGB2GRAY)
+    disp = disp[:h, :w].astype(np.float64)
+    t0, t1 = (torch.from_numpy(g).float()[None] / 255 for g in (g0, g1))
+    k0, k1, _ = vmatcher_matches(matcher, t0, t1)
+    p0, p1 = sift_matches(g0, g1)
+    return {"size": [h, w], "vmatcher": _disparity_stats(k0, k1, disp), "sift": _disparity_stats(p0, p1, disp)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", default=str(ROOT / "vmatcher_hloc/weights/vmatcher-t_homography.pt"))
+    parser.add_argument("--config", default="configs/train_homography_t.yaml", help="for the held-out split")
+    parser.add_argument("--pairs", type=int, default=100)
+    parser.add_argument("--size", type=int, nargs="+", default=[256])
+    parser.add_argument("--seed", type=int, default=777, help="differs from the training validation seed")
+    parser.add_argument("--estimator", choices=["opencv", "poselib"], default="opencv")
+    parser.add_argument("--precision", default="fp32")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--output")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    from vmatcher_hloc.api import load_model
+
+    matcher = load_model("vmatcher-t", weights=args.weights, device="cpu", precision=args.precision)
+    result = {"weights": args.weights, "precision": args.precision,
+              "homography": [homography_benchmark(matcher, args.config, args.pairs, s, args.seed, args.estimator)
+                             for s in args.size],
+              "motorcycle": motorcycle_benchmark(matcher)}
+    for r in result["homography"]:
+        print(f"held-out homographies, {r['pairs']} pairs at {r['size']}px ({r['estimator']} RANSAC 3 px):")
+        for k in ("vmatcher", "sift"):
+            v = r[k]
+            print(f"  {k:9s} AUC@3/5/10 {v['auc@3']:.3f} / {v['auc@5']:.3f} / {v['auc@10']:.3f}  median err "
+                  f"{v['median_corner_error']:.2f} px  matches {v['mean_matches']:.0f}  {v['seconds_per_pair']:.2f} s/pair")
+    m = result["motorcycle"]
+    print(f"Middlebury motorcycle {m['size'][1]}x{m['size'][0]}:")
+    for k in ("vmatcher", "sift"):
+        v = m[k]
+        print(f"  {k:9s} {v['matches']} matches, within 1/3 px {v['within_1/3px']:.3f}, within 1 px "
+              f"{v['within_1px']:.3f}, median error {v['median_error']:.2f} px")
+    if args.output:
+        Path(args.output).write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()

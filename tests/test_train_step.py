@@ -1,0 +1,151 @@
+"""Datasets, a few optimisation steps, trainer checkpoint/resume and weight export (tiny model, small images)."""
+
+import json
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import default_collate
+
+from vmatcher_hloc.config import get_config
+from vmatcher_hloc.train.datasets import HomographyConfig, HomographyDataset, MegaDepthDataset
+from vmatcher_hloc.train.forward import training_forward, use_training_scan
+from vmatcher_hloc.train.losses import total_loss
+from vmatcher_hloc.train.scan import chunked_selective_scan, fast_selective_scan, reference_scan
+from vmatcher_hloc.train.supervision import coarse_supervision, fine_supervision
+
+
+def _texture(h=160, w=200, seed=0):
+    rng = np.random.default_rng(seed)
+    img = cv2.resize(rng.integers(0, 255, (h // 8, w // 8), dtype=np.uint8), (w, h), interpolation=cv2.INTER_CUBIC)
+    return cv2.GaussianBlur(img, (0, 0), 1.0)
+
+
+def test_homography_dataset_pairs_are_consistent():
+    ds = HomographyDataset([_texture()], HomographyConfig(size=(64, 64), photometric=False), length=4, seed=1)
+    s = ds[0]
+    assert s["image0"].shape == (1, 64, 64) and s["valid0"].dtype == torch.bool
+    H = s["H_0to1"].double().numpy()
+    ys, xs = np.mgrid[8:56:4, 8:56:4]
+    p0 = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], 1) @ H.T
+    p1 = p0[:, :2] / p0[:, 2:]
+    keep = (p1 > 2).all(1) & (p1 < 61).all(1) & s["valid0"].numpy()[ys.ravel(), xs.ravel()]
+    i0 = s["image0"][0].numpy()[ys.ravel(), xs.ravel()][keep]
+    i1 = cv2.remap(s["image1"][0].numpy(), p1[keep, 0:1].astype(np.float32), p1[keep, 1:2].astype(np.float32),
+                   cv2.INTER_LINEAR)[:, 0]
+    assert keep.sum() > 20 and np.abs(i0 - i1).mean() < 0.03
+    assert torch.equal(ds[0]["image1"], s["image1"])  # deterministic per (seed, epoch, index)
+
+
+def test_megadepth_layout_sample(tmp_path):
+    """A tiny scene in the official layout: npz + h5 depth + images; depth GT maps points correctly."""
+    (tmp_path / "img").mkdir()
+    (tmp_path / "depth").mkdir()
+    f, size = 60.0, (96, 128)
+    K = np.array([[f, 0, 64], [0, f, 48], [0, 0, 1]])
+    poses = [np.eye(4), np.eye(4)]
+    poses[1][0, 3] = -0.2  # world-to-camera: camera 1 sits 0.2 to the right
+    for k in range(2):
+        cv2.imwrite(str(tmp_path / f"img/{k}.png"), _texture(*size, seed=k))
+        with h5py.File(tmp_path / f"depth/{k}.h5", "w") as h:
+            h["depth"] = np.full(size, 3.0, np.float32)
+    pair_infos = np.empty(1, dtype=object)
+    pair_infos[0] = ((0, 1), 0.5, None)
+    np.savez(tmp_path / "scene.npz", image_paths=np.array(["img/0.png", "img/1.png"], dtype=object),
+             depth_paths=np.array(["depth/0.h5", "depth/1.h5"], dtype=object), intrinsics=np.stack([K, K]),
+             poses=np.stack(poses), pair_infos=pair_infos)
+    ds = MegaDepthDataset(tmp_path, tmp_path / "scene.npz", img_resize=64, depth_pad=200)
+    s = ds[0]
+    assert s["image0"].shape == (1, 64, 64) and s["mask0"].shape == (8, 8)
+    assert s["mask0"][:6].all() and not s["mask0"][6:].any()  # 128x96 -> 64x48, padded to 64x64
+    assert torch.allclose(s["scale0"], torch.tensor([2.0, 2.0]))
+    batch = default_collate([s])
+    spv = coarse_supervision(batch, (8, 8), (8, 8))
+    f = fine_supervision(batch, spv["spv_b_ids"], spv["spv_i_ids"], spv["spv_j_ids"], (8, 8), (8, 8))
+    assert len(f["f_m_ids"]) > 50
+    # original-pixel shift of -f * 0.2 / 3 = -4 px = -2 resized px
+    i, j = spv["spv_i_ids"][f["f_m_ids"]], spv["spv_j_ids"][f["f_m_ids"]]
+    from vmatcher_hloc.train.supervision import cell_points, fine_offsets
+    p0 = cell_points(i, 8) + fine_offsets()[f["f_i_ids"]]
+    p1 = cell_points(j, 8) + fine_offsets()[f["f_j_ids"]] + f["expec_f_gt"]
+    assert torch.allclose(p1 - p0, torch.tensor([-2.0, 0.0]), atol=5e-3)
+    assert not s["mask0"].flatten()[spv["spv_i_ids"]].logical_not().any()  # no GT in padding
+
+
+def test_fast_scan_matches_reference_with_gradients():
+    torch.manual_seed(0)
+    b, d, n, length = 1, 8, 4, 37
+    args = [torch.randn(b, d, length), torch.randn(b, d, length) * 0.5, -torch.rand(d, n) * 5 - 0.5,
+            torch.randn(b, n, length), torch.randn(b, n, length), torch.rand(d), torch.randn(d) * 0.3]
+    outs = []
+    for fn in (reference_scan, fast_selective_scan, chunked_selective_scan):
+        xs = [a.clone().requires_grad_() for a in args]
+        y = fn(*xs[:6], delta_bias=xs[6], delta_softplus=True)
+        (y * torch.linspace(-1, 1, length)).sum().backward()
+        outs.append([y.detach()] + [x.grad for x in xs])
+    for other in outs[1:]:
+        for a, b_ in zip(outs[0], other):
+            assert torch.allclose(a, b_, atol=1e-4, rtol=1e-4)
+
+
+def _tiny_net():
+    from vmatcher_hloc.model import VMatcher
+
+    torch.manual_seed(0)
+    return VMatcher(get_config("vmatcher-t", num_layers=2)).train()
+
+
+def test_a_few_steps_on_one_pair_reduce_the_loss():
+    use_training_scan()
+    net = _tiny_net()
+    ds = HomographyDataset([_texture(seed=3)], HomographyConfig(size=(48, 48), photometric=False), length=1)
+    batch = default_collate([ds[0]])
+    opt = torch.optim.AdamW(net.parameters(), lr=2e-3, weight_decay=0.1)
+
+    def loss_now():
+        torch.manual_seed(1)  # same fine-stage sampling each time
+        out, spv, fspv = training_forward(net, batch)
+        return total_loss(out, spv, fspv)[0]
+
+    first = loss_now()
+    for _ in range(6):
+        loss = loss_now()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss_now() < 0.8 * first
+
+
+def test_trainer_checkpoint_resume_and_export(tmp_path):
+    from vmatcher_hloc.checkpoint import read_state_dict
+    from vmatcher_hloc.train import export_weights
+    from vmatcher_hloc.train.trainer import Trainer, load_config
+
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / f"im{k}.png"), _texture(seed=k))
+    overrides = [f"run_dir={tmp_path / 'run'}", "model_overrides={num_layers: 2}", "max_steps=2",
+                 f"data.sources=[{tmp_path}]", "data.holdout=[im2]", "data.val_pairs=2",
+                 "data.homography={size: [48, 48]}", "optim.batch_size=1", "optim.accumulation=1",
+                 "val_every_steps=2", "log_every_steps=1", "precision=fp32"]
+    t = Trainer(load_config(None, overrides))
+    t.run()
+    split = json.loads((tmp_path / "run/split.json").read_text())
+    assert split["val"] == [str(tmp_path / "im2.png")] and len(split["train"]) == 2
+    ckpt = torch.load(tmp_path / "run/last.ckpt", weights_only=False)
+    assert ckpt["global_step"] == 2 and all(k.startswith("matcher.") for k in ckpt["state_dict"])
+    assert ckpt["optimizer_states"][0]["state"]
+    assert (tmp_path / "run/val_log.jsonl").read_text().count("auc@5") == 1
+    t2 = Trainer(load_config(None, overrides))
+    t2.resume(tmp_path / "run/last.ckpt")
+    assert t2.step == 2 and t2.samples == 2
+    t2.run()
+    assert torch.load(tmp_path / "run/last.ckpt", weights_only=False)["global_step"] == 4
+    out = export_weights(tmp_path / "run/last.ckpt", tmp_path / "w.pt")
+    raw = torch.load(out, weights_only=True)
+    assert raw["meta"]["global_step"] == 4
+    assert all(v.dtype == torch.float16 for v in raw["state_dict"].values() if v.is_floating_point())
+    state = read_state_dict(out)
+    net = _tiny_net()
+    net.load_state_dict(state, strict=True)
