@@ -144,3 +144,33 @@ def test_quantizer_consolidates_in_chunks_identically():
     for a, b in zip(out[0][0], out[1][0]):
         assert np.array_equal(a, b)
     assert np.array_equal(out[0][1][0], out[1][1][0]) and np.array_equal(out[0][1][1], out[1][1][1])
+
+
+@pytest.mark.parametrize("use_numba", [True, False])
+def test_fixed_keypoints_snap_equals_kdtree_including_ties(monkeypatch, use_numba):
+    """Grid/bounded fast paths answer only certain queries; equidistant ones go to hloc's exact KD-tree query."""
+    from scipy.spatial import KDTree
+    if not use_numba:
+        monkeypatch.setattr(merge, "_nn_numba", None)
+    elif merge._nn_numba is None:
+        pytest.skip("numba unavailable")
+    rng = np.random.default_rng(4)
+    n_ties = 0
+    for trial in range(24):
+        me = [1, 2, 4, 1.5, 0.7, 2.0][trial % 6]
+        n = int(rng.integers(1, 3000))
+        ref = np.unique((np.round((rng.uniform(-1, 300, (n, 2)) + 0.5) / 2) * 2 - 0.5).astype(np.float32), axis=0)
+        if trial % 3 == 0:
+            ref = rng.uniform(-1, 300, (n, 2)).astype(np.float32)
+        if trial % 5 == 0:
+            ref = np.concatenate([ref, ref[:20]])  # duplicated keypoints: always a tie
+        q = np.concatenate([np.floor(rng.uniform(-2, 302, (800, 2))) + 0.5, rng.uniform(-2, 302, (400, 2)),
+                            ref[:100] + rng.choice([0, 1, -1, 0.5, me, -me], (min(100, len(ref)), 2))])
+        q = q.astype(np.float32)
+        d, i = KDTree(np.array(ref)).query(q)
+        i[~(d <= me)] = -1
+        assert np.array_equal(merge.FixedKeypoints(ref).assign(q, me), i)
+        d2, _ = KDTree(np.array(ref)).query(q, k=2)
+        n_ties += int(((d2[:, 0] == d2[:, 1]) & (d2[:, 0] <= me)).sum())
+    assert n_ties > 100  # the inputs do exercise equidistant nearest keypoints
+    assert (merge._nn_numba is not None) == use_numba  # the fast path really ran (no silent fallback)

@@ -16,12 +16,16 @@ keys). This module computes the same result with numpy, exactly:
 
 from __future__ import annotations
 
+import logging
+
 from collections import Counter, OrderedDict
 from itertools import chain
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy.spatial import KDTree
+
+logger = logging.getLogger(__name__)
 
 
 def to_cpts(kpts: np.ndarray, ps: float) -> np.ndarray:
@@ -40,7 +44,18 @@ def coord_keys(cpts: np.ndarray) -> np.ndarray:
 
 
 def _group_first_argmax(ids: np.ndarray, scores: np.ndarray) -> np.ndarray:
-    """Per distinct id, the index with the highest score; ties to the first index in ``np.argsort(ids)`` order."""
+    """Per distinct id, the index with the highest score; ties to the first index in ``np.argsort(ids)`` order.
+
+    That is hloc's ``get_grouped_ids`` + ``argmax``; without score ties the order does not matter and a scatter-max
+    suffices, with ties the same ``np.argsort`` call as hloc's decides.
+    """
+    n_ids = int(ids.max()) + 1
+    if n_ids <= max(16 * len(ids), 1 << 17):  # dense scatter arrays stay small
+        best = np.full(n_ids, -np.inf, dtype=np.result_type(scores.dtype, np.float32))
+        np.maximum.at(best, ids, scores)
+        cand = np.flatnonzero(scores == best[ids])
+        if len(cand) == np.count_nonzero(np.bincount(ids, minlength=n_ids)):  # one winner per group: no ties
+            return cand
     order = np.argsort(ids)  # same call as hloc's get_grouped_ids: identical tie order
     sid, ss = ids[order], scores[order]
     starts = np.flatnonzero(np.r_[True, sid[1:] != sid[:-1]])
@@ -61,7 +76,10 @@ def kpids_to_matches0(kpt_ids0: np.ndarray, kpt_ids1: np.ndarray,
     s = scores[valid]
     if len(m0) == 0:
         return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.float16)
-    keep = np.intersect1d(_group_first_argmax(m0, s), _group_first_argmax(m1, s))
+    mark = np.zeros(len(m0), dtype=bool)
+    mark[_group_first_argmax(m0, s)] = True
+    keep1 = _group_first_argmax(m1, s)
+    keep = keep1[mark[keep1]]  # kept by both (hloc: set intersection; order is irrelevant, id0s are unique)
     if len(keep) == 0:
         return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.float16)
     n = int(m0[keep].max()) + 1
@@ -72,25 +90,88 @@ def kpids_to_matches0(kpt_ids0: np.ndarray, kpt_ids1: np.ndarray,
     return matches0, scores0.astype(np.float16)
 
 
+try:  # optional fast path for nearest-keypoint snapping
+    from . import _nn_numba
+except Exception:  # numba missing or broken: KD-tree only
+    _nn_numba = None
+
+
 class FixedKeypoints:
-    """Keypoints that never change (reference features or a finished image): nearest-neighbour snapping."""
+    """Keypoints that never change (reference features or a finished image): nearest-neighbour snapping.
+
+    Equal to hloc's ``KDTree(keypoints).query(kpts)`` + ``dist <= max_error``, with the work done once per image
+    instead of per pair. With numba, a uniform grid of ``max_error`` cells answers every query whose answer is
+    certain; without it, a KD-tree query bounded by ``max_error`` for two neighbours does. Queries with equidistant
+    nearest keypoints (their answer depends on the KD-tree's traversal order) or a distance within rounding of
+    ``max_error`` are re-run exactly as hloc runs them, so results are identical, ties included.
+    """
 
     def __init__(self, keypoints: np.ndarray):
         self.keypoints = np.asarray(keypoints)
         self._tree = None
+        self._grids: Dict[float, tuple] = {}
 
     def __len__(self) -> int:
         return len(self.keypoints)
 
-    def assign(self, kpts: np.ndarray, max_error: float) -> np.ndarray:
-        """Id of the nearest keypoint within ``max_error`` (hloc ``assign_keypoints(update=False)``), else −1."""
-        if len(self.keypoints) == 0 or len(kpts) == 0:
-            return np.full(len(kpts), -1, dtype=np.int64)
+    def _exact(self, kpts: np.ndarray, max_error: float) -> np.ndarray:
+        """hloc's query, verbatim."""
         if self._tree is None:
             self._tree = KDTree(np.array(self.keypoints))
         dist, ids = self._tree.query(kpts)
         ids = np.asarray(ids, dtype=np.int64)
         ids[~(dist <= max_error)] = -1
+        return ids
+
+    def _grid(self, max_error: float):
+        """Dense bucket grid (CSR) with cells of at least ``max_error`` px, at most ~4 cells per keypoint."""
+        grid = self._grids.get(max_error)
+        if grid is None:
+            pts = np.ascontiguousarray(self.keypoints, dtype=np.float64)
+            lo, hi = pts.min(0), pts.max(0)
+            extent = np.maximum(hi - lo, 1.0)
+            cell = max(float(max_error), float(np.sqrt(extent.prod() / (4 * len(pts) + 1024))))
+            c = np.floor(pts / cell).astype(np.int64)
+            ox, oy = c.min(0)
+            nx, ny = (c.max(0) - c.min(0) + 1)
+            flat = (c[:, 0] - ox) * ny + (c[:, 1] - oy)
+            order = np.argsort(flat, kind="stable").astype(np.int64)
+            cstart = np.zeros(nx * ny + 1, np.int64)
+            np.cumsum(np.bincount(flat, minlength=nx * ny), out=cstart[1:])
+            grid = self._grids[max_error] = (pts, order, cstart, int(ox), int(oy), int(nx), int(ny), cell)
+        return grid
+
+    def assign(self, kpts: np.ndarray, max_error: float) -> np.ndarray:
+        """Id of the nearest keypoint within ``max_error`` (hloc ``assign_keypoints(update=False)``), else −1."""
+        global _nn_numba
+        if len(self.keypoints) == 0 or len(kpts) == 0:
+            return np.full(len(kpts), -1, dtype=np.int64)
+        q = np.ascontiguousarray(kpts, dtype=np.float64)
+        if not (max_error > 0 and np.isfinite(q).all() and np.abs(q).max() < 1e6
+                and np.isfinite(self.keypoints).all() and np.abs(self.keypoints).max() < 1e6):
+            return self._exact(kpts, max_error)
+        if _nn_numba is not None:
+            try:
+                ids, status = _nn_numba.grid_nn(q, *self._grid(float(max_error)), float(max_error))
+            except Exception as err:  # numba failed to compile: KD-tree from now on
+                logger.warning("numba nearest-neighbour kernel unavailable (%s); using the KD-tree.", err)
+                _nn_numba = None
+            else:
+                unsure = status == 2
+                if unsure.any():
+                    ids[unsure] = self._exact(np.asarray(kpts)[unsure], max_error)
+                return ids
+        if self._tree is None:
+            self._tree = KDTree(np.array(self.keypoints))
+        if len(self.keypoints) < 2:
+            return self._exact(kpts, max_error)
+        d, i = self._tree.query(kpts, k=2, distance_upper_bound=max_error * (1 + 1e-6) + 1e-9)
+        dist, ids = d[:, 0], np.asarray(i[:, 0], dtype=np.int64)
+        unsure = (np.isfinite(d[:, 1]) & (d[:, 1] <= d[:, 0] * (1 + 1e-9))) | \
+            (np.abs(dist - max_error) <= 1e-9 * max(1.0, max_error))
+        ids[~(dist <= max_error)] = -1
+        if unsure.any():
+            ids[unsure] = self._exact(np.asarray(kpts)[unsure], max_error)
         return ids
 
 
@@ -184,9 +265,15 @@ class Quantizer:
     def finalize(self, max_kps: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray]:
         """Winning sub-bin per cell -> ``(keypoints float32 (K, 2), score (K,))``; top ``max_kps`` by score if truthy."""
         self.consolidate()
-        order = np.lexsort((self._c_first, -self._c_sum, self._c_cell))
-        cell = self._c_cell[order]
-        win = order[np.r_[True, cell[1:] != cell[:-1]]] if len(cell) else order
+        cell, total, first = self._c_cell, self._c_sum, self._c_first
+        best = np.full(self.n_cells, -np.inf, dtype=total.dtype)
+        np.maximum.at(best, cell, total)
+        cand = np.flatnonzero(total == best[cell])
+        earliest = np.full(self.n_cells, np.iinfo(np.int64).max, dtype=np.int64)
+        np.minimum.at(earliest, cell[cand], first[cand])  # ties: first-inserted sub-bin (Counter.most_common)
+        win = np.empty(self.n_cells, dtype=np.int64)
+        is_win = first[cand] == earliest[cell[cand]]
+        win[cell[cand[is_win]]] = cand[is_win]
         kps = self._c_bxy[win].astype(np.float32)
         py = self._c_py[win]
         score = self._c_sum[win].astype(np.float64 if py.any() else self.acc_dtype)
