@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .common import GridSize, map_to_tokens, tokens_to_map
+from .common import GridSize, map_pair, map_pair_grid, map_to_tokens, tokens_to_map
 
 
 class RotaryEmbedding(nn.Module):
@@ -75,9 +75,9 @@ class DownsampledAttention(nn.Module):
         return map_to_tokens(F.interpolate(grid, size=hw, mode="bilinear", align_corners=False))
 
     def forward(self, x0: torch.Tensor, x1: torch.Tensor, hw0: GridSize, hw1: GridSize):
-        (q0, k0, v0), (q1, k1, v1) = (self._qkv(self._down(x, hw)) for x, hw in ((x0, hw0), (x1, hw1)))
+        (q0, k0, v0), (q1, k1, v1) = map_pair_grid(lambda x, hw: self._qkv(self._down(x, hw)), x0, x1, hw0, hw1)
         if self.kind == "self":
-            ctx0, ctx1 = self._attend(q0, k0, v0), self._attend(q1, k1, v1)
+            ctx0, ctx1 = map_pair(self._attend, (q0, k0, v0), (q1, k1, v1))
         else:
-            ctx0, ctx1 = self._attend(q0, k1, v1), self._attend(q1, k0, v0)
-        return self._up(ctx0, hw0), self._up(ctx1, hw1)
+            ctx0, ctx1 = map_pair(self._attend, (q0, k1, v1), (q1, k0, v0))
+        return map_pair_grid(self._up, ctx0, ctx1, hw0, hw1)

@@ -7,7 +7,7 @@ from torch import nn
 
 from ..config import VMatcherConfig
 from .attention import DownsampledAttention
-from .common import GridSize
+from .common import GridSize, map_pair, map_pair_grid
 from .mamba import MambaVisionMixer
 from .mlp import GatedMLP
 
@@ -57,11 +57,14 @@ class Block(nn.Module):
 
     def forward(self, x0: torch.Tensor, x1: torch.Tensor, r0: torch.Tensor | None, r1: torch.Tensor | None,
                 hw0: GridSize, hw1: GridSize):
-        (h0, r0), (h1, r1) = self._prenorm(x0, r0), self._prenorm(x1, r1)
+        if r0 is None:
+            (h0, r0), (h1, r1) = map_pair(lambda x: self._prenorm(x, None), x0, x1)
+        else:
+            (h0, r0), (h1, r1) = map_pair(self._prenorm, (x0, r0), (x1, r1))
         if self.kind == "mamba_v_s":
-            h0, h1 = row_to_column_major(h0, hw0), row_to_column_major(h1, hw1)
+            h0, h1 = map_pair_grid(row_to_column_major, h0, h1, hw0, hw1)
             y0, y1 = self.model(h0, h1, hw0[::-1], hw1[::-1])
-            y0, y1 = column_to_row_major(y0, hw0), column_to_row_major(y1, hw1)
+            y0, y1 = map_pair_grid(column_to_row_major, y0, y1, hw0, hw1)
         else:
             y0, y1 = self.model(h0, h1, hw0, hw1)
         return y0, y1, r0, r1
@@ -83,4 +86,4 @@ def run_blocks(blocks: nn.ModuleList, final_norm: RMSNorm, x0: torch.Tensor, x1:
     r0 = r1 = None
     for block in blocks:
         x0, x1, r0, r1 = block(x0, x1, r0, r1, hw0, hw1)
-    return final_norm(x0 + r0, torch.float32), final_norm(x1 + r1, torch.float32)
+    return map_pair(lambda x, r: final_norm(x + r, torch.float32), (x0, r0), (x1, r1))

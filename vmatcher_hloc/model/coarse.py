@@ -27,13 +27,41 @@ def cell_coordinates(ids: torch.Tensor, hw: GridSize, scale: float | torch.Tenso
     return torch.stack([ids % hw[1], torch.div(ids, hw[1], rounding_mode="floor")], dim=1) * scale
 
 
+def _logsumexp_rows(x: torch.Tensor) -> torch.Tensor:
+    """logsumexp over dim 1 of a 2-D block (torch.logsumexp is several times slower on the CPU)."""
+    top = x.max(1, keepdim=True).values
+    return (x - top).exp().sum(1).log() + top[:, 0]
+
+
+class _OnlineLogSumExp:
+    """logsumexp over dim 0 of a matrix that arrives in row blocks."""
+
+    def __init__(self) -> None:
+        self.max: torch.Tensor | None = None
+        self.sum: torch.Tensor | None = None
+
+    def update(self, block: torch.Tensor) -> None:
+        block_max = block.max(0).values
+        block_sum = (block - block_max).exp().sum(0)
+        if self.max is None:
+            self.max, self.sum = block_max, block_sum
+            return
+        new_max = torch.maximum(self.max, block_max)
+        self.sum = self.sum * (self.max - new_max).exp() + block_sum * (block_max - new_max).exp()
+        self.max = new_max
+
+    def result(self) -> torch.Tensor:
+        return self.sum.log() + self.max
+
+
 class CoarseMatching(nn.Module):
     """No parameters. ``forward`` returns the match ids, confidences and coarse keypoints."""
 
-    def __init__(self, cfg: CoarseMatchingConfig, chunk_rows: int = 256):
+    def __init__(self, cfg: CoarseMatchingConfig, chunk_rows: int = 256, max_cached: int = 2 ** 26):
         super().__init__()
         self.cfg = cfg
         self.chunk_rows = chunk_rows  # rows of the similarity per block in select_chunked (~L2-sized)
+        self.max_cached = max_cached  # select_chunked keeps its blocks up to this many entries (fp32: 256 MB)
 
     def logits(self, feat0: torch.Tensor, feat1: torch.Tensor) -> torch.Tensor:
         """(N, L, C), (N, S, C) -> sim = (f0/16)(f1/16)^T / temperature (N, L, S), fp32 values.
@@ -71,59 +99,65 @@ class CoarseMatching(nn.Module):
 
     def select_chunked(self, feat0: torch.Tensor, feat1: torch.Tensor, hw0: GridSize,
                        hw1: GridSize) -> dict[str, torch.Tensor]:
-        """:meth:`select` (:meth:`similarity`) without the (N, L, S) matrix: blocks of ``chunk_rows`` rows.
+        """:meth:`select` (:meth:`similarity`) without the (N, L, S) matrix, in blocks of ``chunk_rows`` rows.
 
         Opt mode gives exactly the ids and ``mconf`` of the full path (same logits, same tie rules). Full
-        mode ranks log conf = 2 sim - lse_L - lse_S (monotonic in conf) after a first pass for the two
-        log-normalisers; it equals the full path except where conf values tie only after rounding.
+        mode ranks score = (2 sim - lse_S) - lse_L = log conf; it equals the full path except where conf
+        values tie only after rounding. Pass 1: column maxima (and the log-normalisers); pass 2: row
+        maxima and the mutual test. Pass 1's blocks are kept for pass 2 when the matrix has at most
+        ``max_cached`` entries, else recomputed.
         """
-        n, length, _ = feat0.shape
-        valid0 = border_mask(hw0, self.cfg.border_rm, feat0.device)
-        valid1 = border_mask(hw1, self.cfg.border_rm, feat0.device)
+        cfg, length = self.cfg, feat0.shape[1]
+        full = not cfg.skip_softmax
+        valid0 = border_mask(hw0, cfg.border_rm, feat0.device)
+        valid1 = border_mask(hw1, cfg.border_rm, feat0.device)
+        starts = range(0, length, self.chunk_rows)
         out: dict[str, list[torch.Tensor]] = {"b_ids": [], "i_ids": [], "j_ids": [], "mconf": []}
-        for b in range(n):
+        for b in range(feat0.shape[0]):
             f0, f1 = feat0[b:b + 1], feat1[b:b + 1]
-            norm = None if self.cfg.skip_softmax else self._log_normalisers(f0, f1)
-            col_max = feat0.new_full((f1.shape[1],), -torch.inf, dtype=torch.float32)
-            cand_i, cand_j, cand_score, cand_conf = [], [], [], []
-            for start in range(0, length, self.chunk_rows):
-                rows = slice(start, start + self.chunk_rows)
-                sim = self.logits(f0[:, rows], f1)[0]
-                score = sim if norm is None else 2 * sim - norm[0][rows, None] - norm[1]  # log conf
-                col_max = torch.maximum(col_max, score.max(0).values)
-                hit = (score == score.max(1, keepdim=True).values) & valid0[rows, None] & valid1
-                i, j = hit.nonzero().unbind(1)  # row-major: ties in a row come in increasing j
-                cand_i.append(i + start)
-                cand_j.append(j)
-                cand_score.append(score[i, j])
-                cand_conf.append(sim[i, j] if norm is None else
-                                 (sim[i, j] - norm[0][i + start]).exp() * (sim[i, j] - norm[1][j]).exp())
-            i, j, score, conf = (torch.cat(c) for c in (cand_i, cand_j, cand_score, cand_conf))
-            keep = (score == col_max[j]) & (conf > self.cfg.thr)
-            i, j, conf = i[keep], j[keep], conf[keep]
-            first = torch.ones_like(i, dtype=torch.bool)  # the first j of each row, as ``mask.max(dim=2)``
-            first[1:] = i[1:] != i[:-1]
-            out["b_ids"].append(torch.full_like(i[first], b))
-            for key, value in (("i_ids", i), ("j_ids", j), ("mconf", conf)):
-                out[key].append(value[first])
-        return {k: torch.cat(v) for k, v in out.items()}
+            cache = length * f1.shape[1] <= self.max_cached
+            blocks, row_lse, col_lse = [], [], _OnlineLogSumExp()
 
-    def _log_normalisers(self, feat0: torch.Tensor, feat1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """logsumexp of sim over S (per row, (L,)) and over L (per column, (S,)), in row blocks."""
-        row_lse, col_max, col_sum = [], None, None
-        for start in range(0, feat0.shape[1], self.chunk_rows):
-            sim = self.logits(feat0[:, start:start + self.chunk_rows], feat1)[0]
-            row_max = sim.max(1, keepdim=True).values
-            row_lse.append((sim - row_max).exp().sum(1).log() + row_max[:, 0])
-            block_max = sim.max(0).values
-            block_sum = (sim - block_max).exp().sum(0)
-            if col_max is None:
-                col_max, col_sum = block_max, block_sum
-            else:  # online logsumexp over the row blocks
-                new_max = torch.maximum(col_max, block_max)
-                col_sum = col_sum * (col_max - new_max).exp() + block_sum * (block_max - new_max).exp()
-                col_max = new_max
-        return torch.cat(row_lse), col_sum.log() + col_max
+            def block(k: int) -> torch.Tensor:
+                """Block k of sim (Opt) or of 2 sim - lse_S (full; lse_S and lse_L are gathered on the way)."""
+                sim = self.logits(f0[:, starts[k]:starts[k] + self.chunk_rows], f1)[0]
+                if not full:
+                    return sim
+                if k == len(row_lse):
+                    col_lse.update(sim)
+                    row_lse.append(_logsumexp_rows(sim))
+                return 2 * sim - row_lse[k][:, None]
+
+            col_max = None
+            for k in range(len(starts)):  # pass 1
+                value = block(k)
+                block_max = value.max(0).values
+                col_max = block_max if col_max is None else torch.maximum(col_max, block_max)
+                if cache:
+                    blocks.append(value)
+            col_norm = col_lse.result() if full else None
+            col_best = col_max - col_norm if full else col_max  # = max_i (value_ij - lse_L_j) exactly
+            for k, start in enumerate(starts):  # pass 2
+                value = blocks[k] if cache else block(k)
+                score = value - col_norm if full else value
+                mask = (score == score.max(1, keepdim=True).values) & (score == col_best)
+                mask &= valid0[start:start + self.chunk_rows, None] & valid1
+                if not full:
+                    mask &= score > cfg.thr
+                found, j = mask.max(1)  # the first j of each row, as in select()
+                i = found.nonzero()[:, 0]
+                j = j[i]
+                if full:  # conf = softmax over L * softmax over S at (i, j)
+                    sim = (value[i, j] + row_lse[k][i]) / 2
+                    conf = (sim - row_lse[k][i]).exp() * (sim - col_norm[j]).exp()
+                    keep = conf > cfg.thr
+                    i, j, conf = i[keep], j[keep], conf[keep]
+                else:
+                    conf = value[i, j]
+                out["b_ids"].append(torch.full_like(i, b))
+                for key, v in (("i_ids", i + start), ("j_ids", j), ("mconf", conf)):
+                    out[key].append(v)
+        return {k: torch.cat(v) for k, v in out.items()}
 
     def forward(self, feat0: torch.Tensor, feat1: torch.Tensor, hw0_i: GridSize, hw0_c: GridSize,
                 hw1_c: GridSize, scale0: torch.Tensor | None = None, scale1: torch.Tensor | None = None,

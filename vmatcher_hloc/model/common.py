@@ -17,19 +17,42 @@ def map_pair(fn: Callable[..., Any], args0: Tensor | tuple[Tensor, ...],
     """Apply ``fn`` to each image's argument(s), as one batch when all shapes agree.
 
     ``args0``/``args1`` are a tensor or a tuple of tensors (the arguments of ``fn`` for image 0 / 1).
-    The output may be a tensor, a tuple or a dict of tensors; it is split back per image.
+    The output may be a tensor, a tuple or a dict of tensors; it is split back per image (as views, so
+    a following ``map_pair`` joins them again without a copy).
     """
     args0 = args0 if isinstance(args0, tuple) else (args0,)
     args1 = args1 if isinstance(args1, tuple) else (args1,)
     if any(a.shape != b.shape for a, b in zip(args0, args1)):
         return fn(*args0), fn(*args1)
     n = args0[0].shape[0]
-    out = fn(*(torch.cat([a, b]) for a, b in zip(args0, args1)))
+    out = fn(*(join_halves(a, b) for a, b in zip(args0, args1)))
     if isinstance(out, torch.Tensor):
         return out[:n], out[n:]
     if isinstance(out, dict):
         return {k: v[:n] for k, v in out.items()}, {k: v[n:] for k, v in out.items()}
     return tuple(o[:n] for o in out), tuple(o[n:] for o in out)
+
+
+def join_halves(a: Tensor, b: Tensor) -> Tensor:
+    """``torch.cat([a, b])``; at inference a view, without copying, when ``a`` and ``b`` are the two
+    consecutive halves of one dense tensor (what :func:`map_pair` returns), in any memory format."""
+    if torch.is_grad_enabled() or a.dtype != b.dtype or a.shape[1:] != b.shape[1:] or a.stride() != b.stride():
+        return torch.cat([a, b])
+    dense = a.is_contiguous() or (a.ndim == 4 and a.is_contiguous(memory_format=torch.channels_last))
+    batch_bytes = a.stride(0) * a.shape[0] * a.element_size()
+    if (dense and a.numel() and a.stride(0) * a.shape[0] == a.numel()
+            and a.untyped_storage().data_ptr() == b.untyped_storage().data_ptr()
+            and b.data_ptr() == a.data_ptr() + batch_bytes):
+        return a.as_strided((a.shape[0] + b.shape[0], *a.shape[1:]), a.stride())
+    return torch.cat([a, b])
+
+
+def map_pair_grid(fn: Callable[[Tensor, GridSize], Any], x0: Tensor, x1: Tensor, hw0: GridSize,
+                  hw1: GridSize) -> tuple[Any, Any]:
+    """:func:`map_pair` for ``fn(tokens, grid_size)``: one batch when both images have the same grid."""
+    if hw0 == hw1:
+        return map_pair(lambda x: fn(x, hw0), x0, x1)
+    return fn(x0, hw0), fn(x1, hw1)
 
 
 def channels_first(tokens: Tensor) -> Tensor:
