@@ -64,7 +64,8 @@ def main() -> None:
     same = all(np.array_equal(ours[0][n][0], ref[0][n][0]) and np.array_equal(ours[0][n][1], ref[0][n][1])
                for n in ref[0]) and all(np.array_equal(ours[1][p][0], ref[1][p][0]) for p in ref[1])
     for name, ts in times.items():
-        print(f"{name:>10}: median {statistics.median(ts):.3f} s, min {min(ts):.3f} s  ({', '.join(f'{x:.3f}' for x in ts)})")
+        runs = ", ".join(f"{x:.3f}" for x in ts)
+        print(f"{name:>10}: median {statistics.median(ts):.3f} s, min {min(ts):.3f} s  ({runs})")
     speedup = statistics.median(times["reference"]) / statistics.median(times["vectorised"])
     best = min(times["reference"]) / min(times["vectorised"])
     n_kps = sum(len(k) for k, _ in ours[0].values())

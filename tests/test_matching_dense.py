@@ -1,6 +1,5 @@
-"""hloc preprocessing (spec §5), confs (§2), the VMatcher adapter (§9.3/9.4) and an end-to-end run with the real model."""
+"""hloc preprocessing (spec §5), confs (§2), the VMatcher adapter (§9.3/9.4), end to end with the real model."""
 
-import math
 import warnings
 
 import cv2
@@ -11,7 +10,7 @@ import torch
 
 from tests.test_matching_fakes import make_scene, write_pairs_file
 from tests.test_matching_layout import check_layout, compare_with_reference
-from vmatcher_hloc.matching import confs, core, dense, get_conf, main
+from vmatcher_hloc.matching import confs, dense, get_conf, main
 
 
 def aa_bilinear_reference(image: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
@@ -155,7 +154,8 @@ def test_end_to_end_real_model(tmp_path, real_model, monkeypatch):
     conf["preprocessing"]["resize_max"] = 96
     monkeypatch.setitem(dense.MATCHERS, "vmatcher", lambda c: real_model)  # reuse the loaded network
     feats, matches = main(conf, pairs_path, images, tmp_path / "out", max_kps=8192)
-    assert feats.name == "feats_matches-vmatcher_aachen-t.h5" and matches.name == "matches-vmatcher_aachen-t_pairs-e2e.h5"
+    assert feats.name == "feats_matches-vmatcher_aachen-t.h5"
+    assert matches.name == "matches-vmatcher_aachen-t_pairs-e2e.h5"
     n_kps = check_layout(feats, matches, pairs, names)
     assert all(n > 0 for n in n_kps.values())
     compare_with_reference(feats, matches, conf, pairs, set(names))

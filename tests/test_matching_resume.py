@@ -1,7 +1,6 @@
 """Resume safety (spec §6.1): SIGKILL a matching run at any point, rerun, get exactly the uninterrupted files."""
 
 import json
-import os
 import signal
 import subprocess
 import sys

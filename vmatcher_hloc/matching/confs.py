@@ -3,12 +3,12 @@
 Base confs (spec §2; merging parameters follow hloc's LoFTR confs, resize values follow the VMatcher paper's
 localization setup):
 
-| conf                  | output                        | resize_max | max_error | cell_size | use                       |
-|-----------------------|-------------------------------|-----------:|----------:|----------:|---------------------------|
-| `vmatcher`            | `matches-vmatcher`            | 1024       | 1         | 1         | small scenes, most points |
-| `vmatcher_aachen`     | `matches-vmatcher_aachen`     | 1184       | 2         | 8         | Aachen v1.1 SfM + loc     |
-| `vmatcher_superpoint` | `matches-vmatcher_superpoint` | 1184       | 4         | 4         | anchoring to SuperPoint   |
-| `vmatcher_inloc`      | `matches-vmatcher_inloc`      | 800        | 2         | 8         | InLoc                     |
+| conf                  | output                        | resize_max | max_error | cell_size | for                |
+|-----------------------|-------------------------------|-----------:|----------:|----------:|--------------------|
+| `vmatcher`            | `matches-vmatcher`            | 1024       | 1         | 1         | small scenes       |
+| `vmatcher_aachen`     | `matches-vmatcher_aachen`     | 1184       | 2         | 8         | Aachen v1.1        |
+| `vmatcher_superpoint` | `matches-vmatcher_superpoint` | 1184       | 4         | 4         | SuperPoint anchors |
+| `vmatcher_inloc`      | `matches-vmatcher_inloc`      | 800        | 2         | 8         | InLoc              |
 
 Every base conf uses VMatcher-B (``weights: "B"``). Model choices are suffixes: ``-b`` (same as the base), ``-t``
 (VMatcher-T), ``-opt`` (Opt matching: thresholded logits), ``-b-opt``, ``-t-opt``; e.g. ``vmatcher_aachen-t-opt``.

@@ -165,7 +165,8 @@ def match_and_assign(conf: Dict, pairs_path: Path, image_dir: Path, match_path: 
             return
 
         keys = {p: names_to_pair(*p) for p in pairs}
-        to_match = [p for p in pairs if not (keys[p] in staging and staging.flipped[keys[p]] == (p[0] in existing_refs))]
+        staged = {p for p in pairs if keys[p] in staging and staging.flipped[keys[p]] == (p[0] in existing_refs)}
+        to_match = [p for p in pairs if p not in staged]
         check_images(image_dir, list(chain.from_iterable(to_match)), Path(str(match_path) + ".missing.txt"))
         logger.info("%d pairs: %d already in %s, %d staged from an interrupted run, %d to match.",
                     len(all_pairs), len(done), match_path.name, len(pairs) - len(to_match), len(to_match))

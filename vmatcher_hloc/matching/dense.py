@@ -146,7 +146,8 @@ def resolve_model(conf: Dict[str, Any]) -> Tuple[str, Optional[str]]:
 
 
 class VMatcherDense(torch.nn.Module):
-    """hloc dense-matcher contract (spec §9.3/9.4): ``{"image0", "image1"}`` -> keypoints0 (refined), keypoints1, scores.
+    """hloc's dense-matcher contract (spec §9.3/9.4): ``{"image0", "image1"}`` -> keypoints0 (refined), keypoints1,
+    scores.
 
     VMatcher refines its image1 and keeps its image0 on the pixel lattice (half-integer coordinates), so the network
     is called with hloc's images swapped and the outputs swapped back, exactly like hloc's LoFTR wrapper.

@@ -218,7 +218,7 @@ class Quantizer:
 
     def assign(self, kpts: np.ndarray, max_error: float, cell_size: Optional[float] = None,
                weights: Optional[np.ndarray] = None) -> np.ndarray:
-        """Quantize raw keypoints into cells and add ``weights`` (None: Python 1.0) to their sub-bins; return cell ids."""
+        """Quantize raw keypoints into cells, add ``weights`` (None: Python 1.0) to their sub-bins; return cell ids."""
         n = len(kpts)
         if n == 0:
             return np.zeros(0, dtype=np.int64)
@@ -263,7 +263,7 @@ class Quantizer:
         self._c_sum, self._c_first, self._c_py = acc, pos[first], ~nonpy
 
     def finalize(self, max_kps: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray]:
-        """Winning sub-bin per cell -> ``(keypoints float32 (K, 2), score (K,))``; top ``max_kps`` by score if truthy."""
+        """Winning sub-bin per cell -> ``(keypoints float32 (K, 2), score (K,))``; top ``max_kps`` if truthy."""
         self.consolidate()
         cell, total, first = self._c_cell, self._c_sum, self._c_first
         best = np.full(self.n_cells, -np.inf, dtype=total.dtype)
@@ -286,7 +286,7 @@ class Quantizer:
 
 
 def sort_pairs(pairs: Sequence[Tuple[str, str]]) -> List[Tuple[str, str]]:
-    """hloc's aggregation order: by min(#pairs of name0, #pairs of name1), then by the pair (lets images finish early)."""
+    """hloc's aggregation order: by min(#pairs of name0, #pairs of name1), then the pair (images finish early)."""
     per_image = Counter(chain.from_iterable(pairs))
     return [p for _, p in sorted(zip([min(per_image[a], per_image[b]) for a, b in pairs], pairs))]
 
