@@ -68,14 +68,20 @@ class CoarseMatching(nn.Module):
 
         ``fp16matmul``: the product runs under the ambient autocast (its rounding is kept); otherwise in fp32.
         """
-        cfg = self.cfg
-        feat0, feat1 = feat0 / feat0.shape[-1] ** 0.5, feat1 / feat1.shape[-1] ** 0.5
-        context = nullcontext() if cfg.fp16matmul else torch.autocast(feat0.device.type, enabled=False)
+        return self._product(self._operand(feat0), self._operand(feat1))
+
+    def _operand(self, feat: torch.Tensor) -> torch.Tensor:
+        """f / sqrt(C) in the dtype of the product (fp32, or the autocast dtype with ``fp16matmul``)."""
+        feat = feat / feat.shape[-1] ** 0.5
+        if not self.cfg.fp16matmul:
+            return feat.float()
+        device = feat.device.type
+        return feat.to(torch.get_autocast_dtype(device)) if torch.is_autocast_enabled(device) else feat
+
+    def _product(self, f0: torch.Tensor, f1: torch.Tensor) -> torch.Tensor:
+        context = nullcontext() if self.cfg.fp16matmul else torch.autocast(f0.device.type, enabled=False)
         with context:
-            if not cfg.fp16matmul:
-                feat0, feat1 = feat0.float(), feat1.float()
-            sim = torch.einsum("nlc,nsc->nls", feat0, feat1) / cfg.dsmax_temperature
-        return sim.float()
+            return (torch.einsum("nlc,nsc->nls", f0, f1) / self.cfg.dsmax_temperature).float()
 
     def similarity(self, feat0: torch.Tensor, feat1: torch.Tensor) -> torch.Tensor:
         """(N, L, C), (N, S, C) -> conf_matrix (N, L, S): dual softmax, or logits in Opt mode."""
@@ -103,24 +109,24 @@ class CoarseMatching(nn.Module):
 
         Opt mode gives exactly the ids and ``mconf`` of the full path (same logits, same tie rules). Full
         mode ranks score = (2 sim - lse_S) - lse_L = log conf; it equals the full path except where conf
-        values tie only after rounding. Pass 1: column maxima (and the log-normalisers); pass 2: row
-        maxima and the mutual test. Pass 1's blocks are kept for pass 2 when the matrix has at most
-        ``max_cached`` entries, else recomputed.
+        values tie only after rounding. Pass 1: column maxima (and the log-normalisers); pass 2: the
+        mutual test, on the rows whose maximum is some column's maximum. Pass 1's blocks are kept for
+        pass 2 when the matrix has at most ``max_cached`` entries, else recomputed.
         """
-        cfg, length = self.cfg, feat0.shape[1]
+        cfg, length, rows = self.cfg, feat0.shape[1], self.chunk_rows
         full = not cfg.skip_softmax
         valid0 = border_mask(hw0, cfg.border_rm, feat0.device)
         valid1 = border_mask(hw1, cfg.border_rm, feat0.device)
-        starts = range(0, length, self.chunk_rows)
+        starts = range(0, length, rows)
         out: dict[str, list[torch.Tensor]] = {"b_ids": [], "i_ids": [], "j_ids": [], "mconf": []}
         for b in range(feat0.shape[0]):
-            f0, f1 = feat0[b:b + 1], feat1[b:b + 1]
+            f0, f1 = self._operand(feat0[b:b + 1]), self._operand(feat1[b:b + 1])
             cache = length * f1.shape[1] <= self.max_cached
             blocks, row_lse, col_lse = [], [], _OnlineLogSumExp()
 
             def block(k: int) -> torch.Tensor:
                 """Block k of sim (Opt) or of 2 sim - lse_S (full; lse_S and lse_L are gathered on the way)."""
-                sim = self.logits(f0[:, starts[k]:starts[k] + self.chunk_rows], f1)[0]
+                sim = self._product(f0[:, starts[k]:starts[k] + rows], f1)[0]
                 if not full:
                     return sim
                 if k == len(row_lse):
@@ -131,27 +137,29 @@ class CoarseMatching(nn.Module):
             col_max = None
             for k in range(len(starts)):  # pass 1
                 value = block(k)
-                block_max = value.max(0).values
-                col_max = block_max if col_max is None else torch.maximum(col_max, block_max)
+                col_max = value.amax(0) if col_max is None else torch.maximum(col_max, value.amax(0))
                 if cache:
                     blocks.append(value)
             col_norm = col_lse.result() if full else None
             col_best = col_max - col_norm if full else col_max  # = max_i (value_ij - lse_L_j) exactly
+            # a match needs score == col_best[j]: NaN (equal to nothing) rules out border columns and,
+            # in Opt mode, columns at or below the threshold (score == col_best > thr)
+            keep = valid1 if full else valid1 & (col_best > cfg.thr)
+            col_best = torch.where(keep, col_best, torch.nan)
             for k, start in enumerate(starts):  # pass 2
                 value = blocks[k] if cache else block(k)
                 score = value - col_norm if full else value
-                mask = (score == score.max(1, keepdim=True).values) & (score == col_best)
-                mask &= valid0[start:start + self.chunk_rows, None] & valid1
-                if not full:
-                    mask &= score > cfg.thr
+                row_max = score.amax(1)
+                cand = (valid0[start:start + rows] & torch.isin(row_max, col_best)).nonzero()[:, 0]
+                sub = score[cand]
+                mask = (sub == row_max[cand, None]) & (sub == col_best)
                 found, j = mask.max(1)  # the first j of each row, as in select()
-                i = found.nonzero()[:, 0]
-                j = j[i]
+                i, j = cand[found], j[found]
                 if full:  # conf = softmax over L * softmax over S at (i, j)
                     sim = (value[i, j] + row_lse[k][i]) / 2
                     conf = (sim - row_lse[k][i]).exp() * (sim - col_norm[j]).exp()
-                    keep = conf > cfg.thr
-                    i, j, conf = i[keep], j[keep], conf[keep]
+                    above = conf > cfg.thr
+                    i, j, conf = i[above], j[above], conf[above]
                 else:
                     conf = value[i, j]
                 out["b_ids"].append(torch.full_like(i, b))

@@ -44,31 +44,25 @@ def gather_windows(feature_map: torch.Tensor, b_ids: torch.Tensor, cell_ids: tor
 
 def upsampled_windows(half: torch.Tensor, b_ids: torch.Tensor, cell_ids: torch.Tensor, grid_w: int,
                       size: int, stride: int, pad: int) -> torch.Tensor:
-    """``gather_windows(up2(half), ...)`` without the full-resolution map (``half`` (B, C, H/2, W/2)).
+    """``gather_windows(up2(half), ...)`` without the full-resolution map (``half``: (B, C, H/2, W/2)).
 
-    Each window only sees a few half-resolution pixels (6 x 6 for the 8 x 8 and padded 10 x 10 windows at
-    stride 8): gather those patches and apply up2 to them as two small interpolation matrices, built
-    with ``F.interpolate``'s rule (align_corners=False: src = (dst + 0.5) / 2 - 0.5 clamped at 0, the upper
-    neighbour clamped at the edge); pixels in the zero padding get all-zero weights.
+    A window of ``size`` <= stride + 2 pixels only sees the 6 x 6 half-resolution pixels around its cell:
+    up2 of that patch (edge pixels replicated, which is what up2's clamping does at the map border) is
+    exact on its inner 10 x 10 pixels, which hold the window; pixels in the zero padding are zeroed.
     """
     _, _, height, width = half.shape
-    first = torch.div(cell_ids, grid_w, rounding_mode="floor") * stride - pad  # window's first row/col
-    first = torch.stack([first, (cell_ids % grid_w) * stride - pad])  # (2, M): rows, cols
-    base = torch.div(first - 1, 2, rounding_mode="floor")  # first half-resolution pixel a window needs
-    n = (size + 2) // 2 + 1
-    full = first[..., None] + torch.arange(size, device=half.device)  # (2, M, size) output pixels
-    src = ((full + 0.5) * 0.5 - 0.5).clamp(min=0)
-    lo = src.floor()
-    frac = src - lo
+    cells = torch.stack([torch.div(cell_ids, grid_w, rounding_mode="floor"), cell_ids % grid_w])  # (2, M)
+    steps = torch.arange(6, device=half.device)
     limit = torch.tensor([height - 1, width - 1], device=half.device)[:, None, None]
-    hi = torch.minimum(lo + 1, limit)
-    inside = ((full >= 0) & (full < 2 * (limit + 1))).to(frac.dtype)  # not in the zero padding
-    weights = half.new_zeros(2, len(cell_ids), size, n, dtype=frac.dtype)
-    weights.scatter_add_(3, (lo.long() - base[..., None])[..., None], ((1 - frac) * inside)[..., None])
-    weights.scatter_add_(3, (hi.long() - base[..., None])[..., None], (frac * inside)[..., None])
-    idx = torch.minimum((base[..., None] + torch.arange(n, device=half.device)).clamp(min=0), limit)
-    patches = half.permute(0, 2, 3, 1)[b_ids[:, None, None], idx[0][:, :, None], idx[1][:, None, :]]
-    windows = torch.einsum("mpi,mijc,mqj->mpqc", weights[0], patches, weights[1])
+    patch = torch.minimum((cells[..., None] * (stride // 2) - 1 + steps).clamp(min=0), limit)  # (2, M, 6)
+    patches = half.permute(0, 2, 3, 1)[b_ids[:, None, None], patch[0][:, :, None], patch[1][:, None, :]]
+    up = F.interpolate(patches.permute(0, 3, 1, 2), scale_factor=2.0, mode="bilinear", align_corners=False)
+    start = 2 - pad  # the patch's up2 starts 2 pixels before the cell
+    windows = up[..., start:start + size, start:start + size].permute(0, 2, 3, 1)
+    if pad:
+        pixels = cells[..., None] * stride - pad + torch.arange(size, device=half.device)  # (2, M, size)
+        inside = (pixels >= 0) & (pixels <= 2 * limit + 1)
+        windows = windows * (inside[0][:, :, None] & inside[1][:, None, :])[..., None].to(windows.dtype)
     return windows.reshape(len(cell_ids), size * size, -1)
 
 
@@ -139,21 +133,36 @@ def _pixel_offsets(window: int, device: torch.device) -> torch.Tensor:
 class FineMatching(nn.Module):
     """No parameters. Stage 1 picks a pixel pair in the windows; stage 2 refines image 1 sub-pixel."""
 
-    def __init__(self, cfg: FineMatchingConfig):
+    def __init__(self, cfg: FineMatchingConfig, block: int = 512):
         super().__init__()
         self.cfg = cfg
+        self.block = block  # matches per block in the inference path (bounds the (M, 64, 100) temporaries)
 
     def similarities(self, win0: torch.Tensor, win1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """-> conf_matrix_f (M, WW, WW): dual softmax cropped to image 1's central window, and
         sim_matrix_ff (M, WW, (W+2)^2): the last ``slicedim`` channels' similarity for stage 2."""
+        d = self.cfg.local_regress_slicedim
+        sim_ff = torch.einsum("mlc,mrc->mlr", win0[..., -d:], win1[..., -d:] / d ** 0.5).float()
+        return self._conf_f(win0, win1), sim_ff
+
+    def _conf_f(self, win0: torch.Tensor, win1: torch.Tensor) -> torch.Tensor:
         m, ww, c = win0.shape
         w, d = self.cfg.fine_window_size, self.cfg.local_regress_slicedim
         f0, f1 = win0[..., :-d] / c ** 0.5, win1[..., :-d] / c ** 0.5  # divided by sqrt(C), not sqrt(C - d) (quirk)
         sim_f = torch.einsum("mlc,mrc->mlr", f0, f1).float()
-        sim_ff = torch.einsum("mlc,mrc->mlr", win0[..., -d:], win1[..., -d:] / d ** 0.5).float()
         conf_f = sim_f.softmax(1) * sim_f.softmax(2)
-        conf_f = conf_f.reshape(m, ww, w + 2, w + 2)[..., 1:-1, 1:-1].reshape(m, ww, ww)
-        return conf_f, sim_ff
+        return conf_f.reshape(m, ww, w + 2, w + 2)[..., 1:-1, 1:-1].reshape(m, ww, ww)
+
+    def _stage1_blocks(self, win0: torch.Tensor, win1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Inference: the stage-1 argmax (M,) of conf_matrix_f, built ``block`` matches at a time, and the
+        one row of sim_matrix_ff that stage 2 reads, (M, 1, (W+2)^2); neither matrix is kept."""
+        d = self.cfg.local_regress_slicedim
+        idx = torch.cat([self._conf_f(win0[k:k + self.block], win1[k:k + self.block]).flatten(1).argmax(1)
+                         for k in range(0, len(win0), self.block)])
+        idx_l = torch.div(idx, win0.shape[1], rounding_mode="floor")
+        rows = win0[torch.arange(len(win0), device=win0.device), idx_l, -d:]
+        sim_ff = torch.einsum("mlc,mrc->mlr", rows[:, None], win1[..., -d:] / d ** 0.5).float()
+        return idx, sim_ff
 
     def local_expectation(self, sim_ff: torch.Tensor, idx_l: torch.Tensor, idx_r: torch.Tensor) -> torch.Tensor:
         """Stage 2: soft-argmax over the 3x3 neighbourhood -> normalised (x, y) offsets in [-1, 1], (M, 2).
@@ -168,7 +177,7 @@ class FineMatching(nn.Module):
         delta = torch.arange(-1, 2, device=sim_ff.device)
         rows = torch.div(idx_r, w, rounding_mode="floor")[:, None, None] + delta[None, :, None]
         cols = (idx_r % w)[:, None, None] + delta[None, None, :]
-        grid = sim_ff.reshape(m, w * w, w + 2, w + 2)
+        grid = sim_ff.reshape(m, -1, w + 2, w + 2)
         m_ids = torch.arange(m, device=sim_ff.device)[:, None, None]
         local = grid[m_ids, idx_l[:, None, None], rows, cols].reshape(m, 9)
         heat = (local / self.cfg.local_regress_temperature).softmax(-1).reshape(m, 3, 3)
@@ -176,23 +185,34 @@ class FineMatching(nn.Module):
         return torch.stack([(heat.sum(1) * d).sum(-1), (heat.sum(2) * d).sum(-1)], dim=1)
 
     def forward(self, win0: torch.Tensor, win1: torch.Tensor, mkpts0_c: torch.Tensor, mkpts1_c: torch.Tensor,
-                scale0: torch.Tensor | float = 1.0, scale1: torch.Tensor | float = 1.0) -> dict[str, torch.Tensor]:
+                scale0: torch.Tensor | float = 1.0, scale1: torch.Tensor | float = 1.0,
+                return_matrices: bool = True) -> dict[str, torch.Tensor]:
         """Windows + coarse keypoints -> stage-1 keypoints (``mkpts*_c``, overwritten as upstream) and
-        final ``mkpts0_f`` / ``mkpts1_f``. ``scale*``: float or per-match (M, 2) factors."""
+        final ``mkpts0_f`` / ``mkpts1_f``. ``scale*``: float or per-match (M, 2) factors.
+        ``return_matrices=False`` (inference) leaves out ``conf_matrix_f`` / ``sim_matrix_ff`` and works in
+        blocks of matches (same results)."""
         m, ww, _ = win0.shape
         w = self.cfg.fine_window_size
         if m == 0:
             empty = win0.new_zeros(0, 1, dtype=torch.long)
-            return {"mkpts0_c": mkpts0_c, "mkpts1_c": mkpts1_c, "mkpts0_f": mkpts0_c, "mkpts1_f": mkpts1_c,
-                    "idx_l": empty, "idx_r": empty.clone(),
-                    "conf_matrix_f": win0.new_zeros(0, ww, ww), "sim_matrix_ff": win0.new_zeros(0, ww, (w + 2) ** 2)}
-        conf_f, sim_ff = self.similarities(win0, win1)
-        idx = conf_f.reshape(m, -1).argmax(dim=-1)
+            out = {"mkpts0_c": mkpts0_c, "mkpts1_c": mkpts1_c, "mkpts0_f": mkpts0_c, "mkpts1_f": mkpts1_c,
+                   "idx_l": empty, "idx_r": empty.clone()}
+            if return_matrices:
+                out.update(conf_matrix_f=win0.new_zeros(0, ww, ww), sim_matrix_ff=win0.new_zeros(0, ww, (w + 2) ** 2))
+            return out
+        if return_matrices:
+            conf_f, sim_ff = self.similarities(win0, win1)
+            idx = conf_f.reshape(m, -1).argmax(dim=-1)
+        else:
+            idx, sim_ff = self._stage1_blocks(win0, win1)
         idx_l, idx_r = torch.div(idx, ww, rounding_mode="floor"), idx % ww
         offsets = _pixel_offsets(w, win0.device)
         stage1_0 = mkpts0_c + offsets[idx_l] * scale0
         stage1_1 = mkpts1_c + offsets[idx_r] * scale1
-        expectation = self.local_expectation(sim_ff, idx_l, idx_r)
+        expectation = self.local_expectation(sim_ff, idx_l if return_matrices else torch.zeros_like(idx_l), idx_r)
         mkpts1_f = stage1_1 + expectation * (3 // 2) * scale1
-        return {"mkpts0_c": stage1_0, "mkpts1_c": stage1_1, "mkpts0_f": stage1_0, "mkpts1_f": mkpts1_f,
-                "idx_l": idx_l[:, None], "idx_r": idx_r[:, None], "conf_matrix_f": conf_f, "sim_matrix_ff": sim_ff}
+        out = {"mkpts0_c": stage1_0, "mkpts1_c": stage1_1, "mkpts0_f": stage1_0, "mkpts1_f": mkpts1_f,
+               "idx_l": idx_l[:, None], "idx_r": idx_r[:, None]}
+        if return_matrices:
+            out.update(conf_matrix_f=conf_f, sim_matrix_ff=sim_ff)
+        return out

@@ -96,10 +96,8 @@ class VMatcher(nn.Module):
         fine_scale = data["hw0_i"][0] / data["hw0_f"][0]
         s0 = fine_scale * scale0[data["b_ids"]] if scale0 is not None else fine_scale
         s1 = fine_scale * scale1[data["b_ids"]] if scale1 is not None else fine_scale
-        fine = self.fine_matching(win0, win1, data["mkpts0_c"], data["mkpts1_c"], s0, s1)
-        if not self.training:
-            fine.pop("conf_matrix_f"), fine.pop("sim_matrix_ff")
-        data.update(fine)
+        data.update(self.fine_matching(win0, win1, data["mkpts0_c"], data["mkpts1_c"], s0, s1,
+                                       return_matrices=self.training))
         data["W"] = self.config.fine.fine_window_size
         return data
 
