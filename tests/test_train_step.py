@@ -39,8 +39,7 @@ def test_homography_dataset_pairs_are_consistent():
     assert torch.equal(ds[0]["image1"], s["image1"])  # deterministic per (seed, epoch, index)
 
 
-def test_megadepth_layout_sample(tmp_path):
-    """A tiny scene in the official layout: npz + h5 depth + images; depth GT maps points correctly."""
+def _write_megadepth_scene(tmp_path):
     (tmp_path / "img").mkdir()
     (tmp_path / "depth").mkdir()
     f, size = 60.0, (96, 128)
@@ -56,6 +55,11 @@ def test_megadepth_layout_sample(tmp_path):
     np.savez(tmp_path / "scene.npz", image_paths=np.array(["img/0.png", "img/1.png"], dtype=object),
              depth_paths=np.array(["depth/0.h5", "depth/1.h5"], dtype=object), intrinsics=np.stack([K, K]),
              poses=np.stack(poses), pair_infos=pair_infos)
+
+
+def test_megadepth_layout_sample(tmp_path):
+    """A tiny scene in the official layout: npz + h5 depth + images; depth GT maps points correctly."""
+    _write_megadepth_scene(tmp_path)
     ds = MegaDepthDataset(tmp_path, tmp_path / "scene.npz", img_resize=64, depth_pad=200)
     s = ds[0]
     assert s["image0"].shape == (1, 64, 64) and s["mask0"].shape == (8, 8)
@@ -149,3 +153,34 @@ def test_trainer_checkpoint_resume_and_export(tmp_path):
     state = read_state_dict(out)
     net = _tiny_net()
     net.load_state_dict(state, strict=True)
+
+
+def test_trainer_runs_on_megadepth_layout(tmp_path):
+    from vmatcher_hloc.train.trainer import Trainer, load_config
+
+    _write_megadepth_scene(tmp_path)
+    overrides = [f"run_dir={tmp_path / 'run'}", "model_overrides={num_layers: 2}", "max_steps=1",
+                 "data.kind=megadepth", "data.sources=[]", "log_every_steps=1", "precision=fp32",
+                 f"data.megadepth={{root: {tmp_path}, npz: [{tmp_path / 'scene.npz'}], img_resize: 64, depth_pad: 200}}",
+                 "optim.batch_size=1", "optim.accumulation=1", "val_every_steps=0"]
+    t = Trainer(load_config(None, overrides))
+    t.run()
+    row = (tmp_path / "run/train_log.csv").read_text().splitlines()[1].split(",")
+    assert t.step == 1 and float(row[4]) > 0  # a finite, positive loss was logged
+
+
+def test_shipped_configs_parse_and_lr_schedule():
+    from pathlib import Path
+
+    from vmatcher_hloc.train.trainer import TrainConfigError, load_config, lr_at
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = load_config(root / "configs/train_homography_t.yaml")
+    assert cfg.model == "vmatcher-t" and cfg.data.homography["size"] == [256, 256]
+    assert load_config(root / "configs/train_megadepth_t.yaml").data.kind == "megadepth"
+    o = cfg.optim
+    assert lr_at(0, o) == pytest.approx(o.lr * o.warmup_ratio)
+    assert lr_at(o.warmup_steps, o) == pytest.approx(o.lr)
+    assert lr_at(o.total_steps, o) == pytest.approx(o.lr * o.min_lr_ratio)
+    with pytest.raises(TrainConfigError, match="unknown key"):
+        load_config(None, ["optim.lrr=1"])

@@ -51,6 +51,44 @@ class DataConfig:
     val_pairs: int = 64
     val_seed: int = 12345
     epoch_length: int = 100000
+    # kind 'megadepth': {root: DIR, npz: [scene.npz or a folder of them], min_overlap_score, img_resize,
+    # depth_pad}; validation still uses homographies of the held-out ``sources`` (if any)
+    megadepth: dict = field(default_factory=dict)
+
+
+class RandomPairs(torch.utils.data.Dataset):
+    """Sample ``i`` of an epoch = a seeded random pair of ``base`` (with replacement), for resumable runs."""
+
+    def __init__(self, base, length: int, seed: int):
+        self.base, self.length, self.seed, self.epoch = base, length, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, idx: int) -> dict:
+        return self.base[int(np.random.default_rng([self.seed, self.epoch, idx]).integers(len(self.base)))]
+
+
+def megadepth_dataset(md: dict, base: Path):
+    """ConcatDataset of MegaDepth scenes from ``md`` (see ``DataConfig.megadepth``)."""
+    from .datasets import MegaDepthDataset
+
+    if "root" not in md or "npz" not in md:
+        raise TrainConfigError("data.megadepth needs 'root' and 'npz' (scene-info files or folders)")
+    resolve = lambda p: Path(p) if Path(p).is_absolute() else base / p  # noqa: E731
+    files = []
+    for item in md["npz"] if isinstance(md["npz"], list) else [md["npz"]]:
+        item = resolve(item)
+        files += sorted(item.glob("*.npz")) if item.is_dir() else [item]
+    if not files:
+        raise TrainConfigError(f"data.megadepth.npz: no scene-info .npz files in {md['npz']}")
+    scenes = [MegaDepthDataset(resolve(md["root"]), f, md.get("min_overlap_score", 0.0),
+                               img_resize=md.get("img_resize", 832), depth_pad=md.get("depth_pad", 2000))
+              for f in files]
+    return torch.utils.data.ConcatDataset([s for s in scenes if len(s)])
 
 
 @dataclass
@@ -147,7 +185,7 @@ def split_sources(cfg: DataConfig, base: Path) -> tuple[dict[str, np.ndarray], d
     sources = {k: v for k, v in sources.items() if not any(e in k for e in cfg.exclude)}
     val = {k: v for k, v in sources.items() if any(h in k for h in cfg.holdout)}
     train = {k: v for k, v in sources.items() if k not in val}
-    if not train:
+    if not train and cfg.kind == "homography":
         raise TrainConfigError(f"no training images in {cfg.sources} (after holdout {cfg.holdout})")
     return train, val
 
@@ -204,12 +242,17 @@ class Trainer:
         self.opt = torch.optim.AdamW(self.net.parameters(), lr=o.lr, betas=o.betas, eps=o.eps,
                                      weight_decay=o.weight_decay)
         self.loss_cfg = LossConfig(**cfg.loss)
-        train_src, val_src = split_sources(cfg.data, base)
+        if cfg.data.kind not in ("homography", "megadepth"):
+            raise TrainConfigError(f"data.kind must be 'homography' or 'megadepth', not {cfg.data.kind!r}")
+        train_src, val_src = split_sources(cfg.data, base) if cfg.data.sources else ({}, {})
         hcfg = HomographyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.data.homography.items()})
         vcfg = copy.deepcopy(hcfg)
         for k, v in cfg.data.val_homography.items():
             setattr(vcfg, k, tuple(v) if isinstance(v, list) else v)
-        self.train_set = HomographyDataset(train_src, hcfg, length=cfg.data.epoch_length, seed=cfg.seed)
+        if cfg.data.kind == "megadepth":
+            self.train_set = RandomPairs(megadepth_dataset(cfg.data.megadepth, base), cfg.data.epoch_length, cfg.seed)
+        else:
+            self.train_set = HomographyDataset(train_src, hcfg, length=cfg.data.epoch_length, seed=cfg.seed)
         self.val_set = (HomographyDataset(val_src, vcfg, length=cfg.data.val_pairs, seed=cfg.data.val_seed)
                         if val_src and cfg.data.val_pairs > 0 else None)
         (self.run_dir / "split.json").write_text(json.dumps(
