@@ -10,6 +10,7 @@ threads: 2
 precision: bf16
 channels_last: true
 fast_scan: true
+convs_fp32: true      # bf16 conv backward is slow on CPU: convs fp32, Mamba/MLP/attention bf16
 data:
   kind: homography
   sources: [../shared/data, "skimage:all"]

@@ -78,3 +78,32 @@ def training_forward(net, batch: dict, train_coarse_percent: float | None = None
     out = {"conf_matrix": conf, "conf_matrix_f": conf_f, "sim_matrix_ff": sim_ff, "num_pred": len(pred["b_ids"]),
            "hw0_c": hw0_c, "hw1_c": hw1_c, **ids}
     return out, spv, fspv
+
+
+def _float(x):
+    if torch.is_tensor(x):
+        return x.float() if x.is_floating_point() else x
+    if isinstance(x, tuple):
+        return tuple(_float(v) for v in x)
+    return x
+
+
+def convs_in_fp32(net) -> None:
+    """Run the convolutional parts (backbone, fine preprocess) outside autocast.
+
+    On CPU, bf16 convolution *backward* is several times slower than fp32 (oneDNN), while bf16 linear
+    layers are ~4x faster than fp32; so under bf16 autocast the Mamba / MLP / attention blocks run in
+    bf16 and the convs in fp32. Idempotent.
+    """
+    for module in (net.backbone, net.fine_preprocess):
+        if getattr(module, "_convs_fp32", False):
+            continue
+        forward = module.forward
+
+        def wrapped(*args, _forward=forward, **kwargs):
+            device = next(iter(net.parameters())).device.type
+            with torch.autocast(device, enabled=False):
+                return _forward(*_float(args), **{k: _float(v) for k, v in kwargs.items()})
+
+        module.forward = wrapped
+        module._convs_fp32 = True

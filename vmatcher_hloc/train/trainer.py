@@ -28,7 +28,7 @@ from ..config import get_config
 from ..errors import VMatcherError
 from .datasets import HomographyConfig, HomographyDataset, load_sources
 from .evaluation import corner_error, estimate_homography, pose_auc
-from .forward import training_forward, use_training_scan
+from .forward import convs_in_fp32, training_forward, use_training_scan
 from .losses import LossConfig, total_loss
 
 logger = logging.getLogger(__name__)
@@ -117,6 +117,7 @@ class TrainConfig:
     channels_last: bool = True
     device: str = "cpu"
     fast_scan: bool = True
+    convs_fp32: bool = True  # under bf16 autocast on CPU: convs in fp32 (bf16 conv backward is slow)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     loss: dict = field(default_factory=dict)  # LossConfig fields
@@ -238,6 +239,8 @@ class Trainer:
         self.net = VMatcher(get_config(cfg.model, **cfg.model_overrides)).to(cfg.device).train()
         if cfg.channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
+        if cfg.convs_fp32 and cfg.precision == "bf16":
+            convs_in_fp32(self.net)
         o = cfg.optim
         self.opt = torch.optim.AdamW(self.net.parameters(), lr=o.lr, betas=o.betas, eps=o.eps,
                                      weight_decay=o.weight_decay)
