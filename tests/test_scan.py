@@ -256,11 +256,13 @@ def test_fallback_when_numba_kernel_fails(monkeypatch, caplog):
         calls.append(1)
         raise RuntimeError("Failed in nopython mode pipeline (step: nopython frontend)\nmore lines")
 
-    monkeypatch.setattr(_scan_numba, "scan_kernel", broken)
+    monkeypatch.setattr(_scan_numba, "scan_rows", broken)
     x = make_inputs()
     with caplog.at_level(logging.WARNING, logger=scan.__name__):
-        ys = [scan.selective_scan(**x, impl="numba") for _ in range(2)]
-    assert len(calls) == 1  # not retried after the failure
+        ys = [scan.selective_scan(**x, impl="numba")]
+        n_calls = len(calls)
+        ys.append(scan.selective_scan(**x, impl="numba"))
+    assert n_calls >= 1 and len(calls) == n_calls  # not retried after the failure
     assert caplog.text.count("numba kernel failed") == 1 and "more lines" not in caplog.text
     ref = scan.selective_scan_ref(**x)
     assert all(rel_err(y, ref) < 1e-5 for y in ys)
@@ -287,3 +289,22 @@ def test_numba_expf_accuracy():
     normal = ex > 1.2e-38
     assert np.max(np.abs(y[normal] - ex[normal]) / ex[normal]) < 3e-7
     assert np.all(y[~normal] == 0.0) and y[-1] == 1.0
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+def test_numba_thread_split_is_exact():
+    import numpy as np
+
+    from vmatcher_hloc.model import _scan_numba
+
+    x = make_inputs(b=2, d=5, n=4, l=30)
+    dt = torch.nn.functional.softplus(x["delta"] + x["delta_bias"][:, None]).numpy()
+    args = (x["u"].numpy(), dt, x["A"].numpy(), x["B"].transpose(1, 2).contiguous().numpy(),
+            x["C"].transpose(1, 2).contiguous().numpy(), x["D"].numpy())
+    outs = []
+    for threads in (1, 2, 3, 64):
+        out = np.full(x["u"].shape, np.nan, np.float32)
+        _scan_numba.scan(*args, out, threads=threads)
+        outs.append(out)
+    assert all(np.array_equal(outs[0], o) for o in outs[1:])
+    assert rel_err(torch.from_numpy(outs[0]), REF(**x)) < 1e-5

@@ -7,11 +7,11 @@ call) as "numba unavailable" and falls back to the PyTorch path.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
-import numba
 import numpy as np
 from llvmlite import ir
-from numba import njit, prange, types
+from numba import njit, types
 from numba.extending import intrinsic
 
 
@@ -54,23 +54,25 @@ def expf(x):
     return y if x >= _LO else _F0
 
 
-@njit(parallel=True, fastmath=False, cache=True, boundscheck=False)
-def scan_kernel(u, dt, A, Bt, Ct, D, out):
-    """out[b, d, t] = sum_s Ct[b, t, s] h_t[s] + D[d] u[b, d, t], h_t = exp(dt A) h_{t-1} + dt Bt u.
+@njit(nogil=True, fastmath=False, cache=True, boundscheck=False)
+def scan_rows(u, dt, A, Bt, Ct, D, out, r0, r1):
+    """out[b, d, t] = sum_s Ct[b, t, s] h_t[s] + D[d] u[b, d, t], h_t = exp(dt A) h_{t-1} + dt Bt u
+    (dt A clamped at MIN_DECAY_EXPONENT), for the rows b * d_total + d in [r0, r1).
 
     u, dt, out: (b, d, l) float32 C-contiguous (dt already softplus'd, bias included); A: (d, n);
     Bt, Ct: (b, l, n) (time-major so that the per-step state loop reads contiguous memory); D: (d,).
-    One (b, d) row per prange task, its n states in a local array; everything float32.
+    One (b, d) row at a time, its n states in a local array; everything float32.
     """
-    nb, nd, nl = u.shape
+    nd, nl = u.shape[1], u.shape[2]
     ns = A.shape[1]
-    for i in prange(nb * nd):
+    h = np.empty(ns, np.float32)
+    tmp = np.empty(ns, np.float32)
+    for i in range(r0, r1):
         b = i // nd
         d = i - b * nd
         a = A[d]
         dd = D[d]
-        h = np.zeros(ns, np.float32)
-        tmp = np.empty(ns, np.float32)
+        h[:] = _F0
         for t in range(nl):
             dtt = dt[b, d, t]
             x = u[b, d, t]
@@ -87,6 +89,28 @@ def scan_kernel(u, dt, A, Bt, Ct, D, out):
             out[b, d, t] = y + dd * x
 
 
-def set_threads(n: int) -> None:
-    """Use ``n`` numba threads (clipped to the pool size)."""
-    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
+# Rows are split over Python threads running the nogil kernel rather than numba's parallel=True: numba's
+# 'omp' threading layer (the one picked here, without TBB) made the PyTorch ops that follow a kernel call
+# 20-50x slower for seconds on this 2-core machine (its worker kept burning a core alongside every torch
+# op), and its 'workqueue' layer aborts the process on concurrent calls from several threads.
+_pool: list = [None, 0]
+
+
+def scan(u, dt, A, Bt, Ct, D, out, threads: int) -> None:
+    """Run the kernel over all rows, split into ``threads`` contiguous blocks (the caller runs one)."""
+    rows = u.shape[0] * u.shape[1]
+    threads = max(1, min(threads, rows))
+    if threads == 1:
+        scan_rows(u, dt, A, Bt, Ct, D, out, 0, rows)
+        return
+    if _pool[1] < threads - 1:
+        if _pool[0] is not None:
+            _pool[0].shutdown(wait=False)
+        _pool[0] = ThreadPoolExecutor(threads - 1, thread_name_prefix="vmatcher-scan")
+        _pool[1] = threads - 1
+    bounds = [rows * k // threads for k in range(threads + 1)]
+    futures = [_pool[0].submit(scan_rows, u, dt, A, Bt, Ct, D, out, bounds[k], bounds[k + 1])
+               for k in range(1, threads)]
+    scan_rows(u, dt, A, Bt, Ct, D, out, bounds[0], bounds[1])
+    for f in futures:
+        f.result()

@@ -7,7 +7,8 @@ All math runs in fp32 (fp64 when ``u`` is fp64, for gradcheck); y is returned in
 
 Implementations (``impl``):
 - ``"cuda"``: mamba_ssm's CUDA kernel (``selective_scan_fn``) for CUDA tensors, when importable.
-- ``"numba"``: a compiled CPU loop kernel (inference only), parallel over (batch, channel).
+- ``"numba"``: a compiled CPU loop kernel (inference only), rows (batch, channel) split over
+  ``torch.get_num_threads()`` threads.
 - ``"chunked"``: pure PyTorch, differentiable (hand-written backward), stable for any decay. The sequence is
   cut into ~sqrt(l) chunks; the recurrence runs step by step inside all chunks at once (vectorised over
   chunks), and chunk-end states are chained. Only decay factors exp(Δ A) <= 1 (A <= 0) and their products
@@ -203,9 +204,8 @@ def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Optional[Te
         Df = D.to(f32).contiguous() if D is not None else uf.new_zeros(d)
         out = torch.empty((b, d, l), dtype=f32)
         try:
-            mod.set_threads(torch.get_num_threads())
-            mod.scan_kernel(uf.numpy(), dt.numpy(), Af.numpy(), Bt.numpy(), Ct.numpy(), Df.numpy(),
-                            out.numpy())
+            mod.scan(uf.numpy(), dt.numpy(), Af.numpy(), Bt.numpy(), Ct.numpy(), Df.numpy(), out.numpy(),
+                     threads=torch.get_num_threads())
         except Exception as e:  # typing/compilation/threading-layer errors: fall back for good
             first_line = str(e).splitlines()[0] if str(e) else ""
             _disable_numba(f"the numba kernel failed ({type(e).__name__}: {first_line})")
