@@ -153,6 +153,9 @@ def test_trainer_checkpoint_resume_and_export(tmp_path):
     state = read_state_dict(out)
     net = _tiny_net()
     net.load_state_dict(state, strict=True)
+    t3 = Trainer(load_config(None, overrides))
+    t3.resume(out)  # exported weights resume too (fresh optimizer)
+    assert t3.step == 4 and t3.samples == 4
 
 
 def test_trainer_runs_on_megadepth_layout(tmp_path):

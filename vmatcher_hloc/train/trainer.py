@@ -286,10 +286,12 @@ class Trainer:
         self.net.load_state_dict(state, strict=True)
         if ckpt.get("optimizer_states"):
             self.opt.load_state_dict(ckpt["optimizer_states"][0])
-        self.step = int(ckpt.get("global_step", 0))
-        meta = ckpt.get("vmatcher_hloc", {})
-        self.samples, self.wall = int(meta.get("samples", 0)), float(meta.get("wall_seconds", 0.0))
-        self.best = float(meta.get("best", -1.0))
+        # an exported weights file (``train export``) also resumes: weights + counters, fresh optimizer
+        meta = ckpt.get("vmatcher_hloc") or {**ckpt.get("meta", {}),
+                                             "wall_seconds": 3600 * float(ckpt.get("meta", {}).get("wall_hours") or 0)}
+        self.step = int(ckpt.get("global_step", meta.get("global_step") or 0))
+        self.samples, self.wall = int(meta.get("samples") or 0), float(meta.get("wall_seconds") or 0.0)
+        self.best = float(meta.get("best", -1.0) if "best" in meta else -1.0)
         if "torch_rng" in meta:
             torch.set_rng_state(meta["torch_rng"])
         logger.info("resumed %s at step %d (%d samples, %.1f h)", path, self.step, self.samples, self.wall / 3600)
