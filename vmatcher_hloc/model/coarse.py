@@ -78,10 +78,12 @@ class CoarseMatching(nn.Module):
         device = feat.device.type
         return feat.to(torch.get_autocast_dtype(device)) if torch.is_autocast_enabled(device) else feat
 
-    def _product(self, f0: torch.Tensor, f1: torch.Tensor) -> torch.Tensor:
+    def _product(self, f0: torch.Tensor, f1: torch.Tensor, as_float: bool = True) -> torch.Tensor:
+        """sim in fp32 (``as_float``), or in the product's dtype (bf16 values compare like their fp32 copies)."""
         context = nullcontext() if self.cfg.fp16matmul else torch.autocast(f0.device.type, enabled=False)
         with context:
-            return (torch.einsum("nlc,nsc->nls", f0, f1) / self.cfg.dsmax_temperature).float()
+            sim = torch.einsum("nlc,nsc->nls", f0, f1) / self.cfg.dsmax_temperature
+        return sim.float() if as_float else sim
 
     def similarity(self, feat0: torch.Tensor, feat1: torch.Tensor) -> torch.Tensor:
         """(N, L, C), (N, S, C) -> conf_matrix (N, L, S): dual softmax, or logits in Opt mode."""
@@ -121,12 +123,12 @@ class CoarseMatching(nn.Module):
         out: dict[str, list[torch.Tensor]] = {"b_ids": [], "i_ids": [], "j_ids": [], "mconf": []}
         for b in range(feat0.shape[0]):
             f0, f1 = self._operand(feat0[b:b + 1]), self._operand(feat1[b:b + 1])
-            cache = length * f1.shape[1] <= self.max_cached
+            cache = full and length * f1.shape[1] <= self.max_cached  # Opt blocks are cheap to recompute
             blocks, row_lse, col_lse = [], [], _OnlineLogSumExp()
 
             def block(k: int) -> torch.Tensor:
                 """Block k of sim (Opt) or of 2 sim - lse_S (full; lse_S and lse_L are gathered on the way)."""
-                sim = self._product(f0[:, starts[k]:starts[k] + rows], f1)[0]
+                sim = self._product(f0[:, starts[k]:starts[k] + rows], f1, as_float=full)[0]
                 if not full:
                     return sim
                 if k == len(row_lse):
@@ -144,7 +146,7 @@ class CoarseMatching(nn.Module):
             col_best = col_max - col_norm if full else col_max  # = max_i (value_ij - lse_L_j) exactly
             # a match needs score == col_best[j]: NaN (equal to nothing) rules out border columns and,
             # in Opt mode, columns at or below the threshold (score == col_best > thr)
-            keep = valid1 if full else valid1 & (col_best > cfg.thr)
+            keep = valid1 if full else valid1 & (col_best.float() > cfg.thr)
             col_best = torch.where(keep, col_best, torch.nan)
             for k, start in enumerate(starts):  # pass 2
                 value = blocks[k] if cache else block(k)
@@ -161,7 +163,7 @@ class CoarseMatching(nn.Module):
                     above = conf > cfg.thr
                     i, j, conf = i[above], j[above], conf[above]
                 else:
-                    conf = value[i, j]
+                    conf = value[i, j].float()
                 out["b_ids"].append(torch.full_like(i, b))
                 for key, v in (("i_ids", i + start), ("j_ids", j), ("mconf", conf)):
                     out[key].append(v)

@@ -155,13 +155,16 @@ class FineMatching(nn.Module):
 
     def _stage1_blocks(self, win0: torch.Tensor, win1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Inference: the stage-1 argmax (M,) of conf_matrix_f, built ``block`` matches at a time, and the
-        one row of sim_matrix_ff that stage 2 reads, (M, 1, (W+2)^2); neither matrix is kept."""
+        one row of sim_matrix_ff that stage 2 reads, (M, 1, (W+2)^2); neither matrix is kept. The products
+        run in fp32 even under bf16 autocast: bf16-rounded pixel similarities flip many stage-1 argmaxes,
+        and these products are a small part of the forward."""
         d = self.cfg.local_regress_slicedim
-        idx = torch.cat([self._conf_f(win0[k:k + self.block], win1[k:k + self.block]).flatten(1).argmax(1)
-                         for k in range(0, len(win0), self.block)])
-        idx_l = torch.div(idx, win0.shape[1], rounding_mode="floor")
-        rows = win0[torch.arange(len(win0), device=win0.device), idx_l, -d:]
-        sim_ff = torch.einsum("mlc,mrc->mlr", rows[:, None], win1[..., -d:] / d ** 0.5).float()
+        with torch.autocast(win0.device.type, enabled=False):
+            idx = torch.cat([self._conf_f(win0[k:k + self.block].float(), win1[k:k + self.block].float())
+                             .flatten(1).argmax(1) for k in range(0, len(win0), self.block)])
+            idx_l = torch.div(idx, win0.shape[1], rounding_mode="floor")
+            rows = win0[torch.arange(len(win0), device=win0.device), idx_l, -d:].float()
+            sim_ff = torch.einsum("mlc,mrc->mlr", rows[:, None], win1[..., -d:].float() / d ** 0.5)
         return idx, sim_ff
 
     def local_expectation(self, sim_ff: torch.Tensor, idx_l: torch.Tensor, idx_r: torch.Tensor) -> torch.Tensor:

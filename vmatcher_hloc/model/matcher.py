@@ -28,7 +28,10 @@ def check_image_size(image: torch.Tensor, name: str) -> None:
 
 
 def _nan_to_zero(x: torch.Tensor) -> torch.Tensor:
-    return torch.nan_to_num(x, nan=0.0, posinf=torch.inf, neginf=-torch.inf) if torch.isnan(x).any() else x
+    """NaN -> 0, infinities kept; a finite sum (one reduction, no temporary) proves there is no NaN."""
+    if torch.isfinite(x.sum()) or not torch.isnan(x).any():
+        return x
+    return torch.nan_to_num(x, nan=0.0, posinf=torch.inf, neginf=-torch.inf)
 
 
 class VMatcher(nn.Module):

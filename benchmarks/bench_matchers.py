@@ -1,0 +1,235 @@
+"""VMatcher T/B x full/Opt x fp32/bf16 against LoFTR (kornia) and EfficientLoFTR (transformers) on the CPU.
+
+Every configuration runs in its own worker process (so that its peak RSS is its own); the parent sends
+"run once" to the workers in turn, so the configurations are timed interleaved under the same machine
+load. Per configuration: ``--warmup`` untimed runs, then ``--runs`` timed runs (median and min reported),
+the number of matches and the worker's peak RSS (``ru_maxrss``: imports + model + the largest forward).
+
+All models get the same grayscale pair (640x480 TUM frames from ../shared, or scikit-image photos).
+LoFTR and ELoFTR have RANDOM weights (no peer weights can be downloaded here), and so does VMatcher
+unless ``--weights`` is given: random weights do not change the work of the networks, but they do
+change the number of matches, so every matcher's coarse threshold is lowered to keep every mutual
+nearest neighbour (the most fine-stage work). Example (the README table):
+
+    MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=17179869184 \\
+        python benchmarks/bench_matchers.py --size 640x480 --runs 5
+    python benchmarks/bench_matchers.py --size 1184x888 --runs 3 --configs vmatcher-t-opt-bf16 vmatcher-b-opt-bf16
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("VMATCHER_SHARED", ROOT.parent / "shared"))
+PAIRS = {  # (folder, two files) per aspect ratio; the first that exists is used
+    "freiburg": ("data/freiburg", ("1341847980.722988.png", "1341847983.738736.png")),
+    "sceaux": ("data/sceaux_castle", ("100_7100.jpg", "100_7101.jpg")),
+}
+VMATCHER = [f"vmatcher-{m}-{mode}-{p}" for m in ("t", "b") for mode in ("full", "opt") for p in ("fp32", "bf16")]
+PEERS = ["loftr-fp32", "loftr-bf16", "eloftr-fp32", "eloftr-bf16"]
+
+
+def load_pair(width: int, height: int, pair: str) -> tuple[np.ndarray, np.ndarray]:
+    """Two real grayscale frames resized to width x height, float32 in [0, 1]."""
+    import cv2
+
+    folder, names = PAIRS[pair]
+    paths = [SHARED / folder / n for n in names]
+    if all(p.exists() for p in paths):
+        images = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in paths]
+        source = f"{folder}/{names[0]}, {names[1]}"
+    else:
+        from skimage import color, data
+
+        rgb = data.astronaut()
+        images = [(color.rgb2gray(rgb) * 255).astype(np.uint8),
+                  (color.rgb2gray(rgb[16:, 24:]) * 255).astype(np.uint8)]
+        source = "scikit-image astronaut (crop-shifted pair)"
+    out = [cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32) / 255
+           for img in images]
+    return out[0], out[1], source
+
+
+def build(config: str, weights: str | None):
+    """-> (callable(image0, image1) -> number of matches, description)."""
+    import torch
+
+    family, *rest = config.split("-")
+    precision = rest[-1]
+    if family == "vmatcher":
+        from vmatcher_hloc import load_model
+
+        size, mode = rest[0], rest[1]
+        opt = mode == "opt"
+        thr = None if weights else (-1e4 if opt else 0.0)  # random weights: every mutual NN
+        overrides = {} if thr is None else {"thr": thr}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            matcher = load_model(f"vmatcher-{size}", weights=weights, device="cpu", precision=precision,
+                                 opt=opt, **overrides)
+
+        def run(a, b):
+            return len(matcher.match_tensors(a, b)["scores"])
+
+        return run, f"weights={weights or 'random'}, thr={'default' if thr is None else thr}"
+
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+    fmt = torch.channels_last if precision == "bf16" else torch.contiguous_format
+    if family == "loftr":
+        import copy
+
+        from kornia.feature import LoFTR
+        from kornia.feature.loftr.loftr import default_cfg
+
+        cfg = copy.deepcopy(default_cfg)
+        cfg["match_coarse"]["thr"] = 0.0
+        net = LoFTR(pretrained=None, config=cfg).eval().to(memory_format=fmt)
+
+        def run(a, b):
+            with torch.inference_mode(), autocast:
+                out = net({"image0": a.contiguous(memory_format=fmt), "image1": b.contiguous(memory_format=fmt)})
+            return len(out["keypoints0"])
+
+        return run, "kornia LoFTR (outdoor config), random weights, coarse thr 0"
+    if family == "eloftr":
+        from transformers import EfficientLoFTRConfig, EfficientLoFTRForKeypointMatching
+
+        net = EfficientLoFTRForKeypointMatching(EfficientLoFTRConfig(coarse_matching_threshold=0.0))
+        net = net.eval().to(memory_format=fmt)
+
+        def run(a, b):
+            pixels = torch.stack([a, b], 1).expand(-1, -1, 3, -1, -1)  # (1, 2, 3, H, W)
+            with torch.inference_mode(), autocast:
+                out = net(pixel_values=pixels)
+            return int((out.matches[0, 0] > -1).sum())
+
+        return run, "transformers EfficientLoFTR (default config), random weights, coarse thr 0"
+    raise ValueError(f"unknown configuration {config!r}")
+
+
+def worker(conn, config: str, weights: str | None, threads: int, image0, image1) -> None:
+    """Build ``config``; then on "run" match the pair once and answer (seconds, matches), on "stop" answer
+    the peak RSS in MB. Failures are answered as ("error", message)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    try:
+        run, desc = build(config, weights)
+        a, b = (torch.from_numpy(x)[None, None] for x in (image0, image1))
+    except Exception as err:  # noqa: BLE001 (reported by the parent)
+        conn.send(("error", f"{type(err).__name__}: {err}"))
+        return
+    conn.send(("ready", desc, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+    while True:
+        if conn.recv() == "stop":
+            conn.send(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+            return
+        try:
+            start = time.perf_counter()
+            n = run(a, b)
+            conn.send((time.perf_counter() - start, n))
+        except Exception as err:  # noqa: BLE001
+            conn.send(("error", f"{type(err).__name__}: {str(err).splitlines()[0]}"))
+
+
+def machine() -> str:
+    try:
+        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        model = next(line.split(":", 1)[1].strip() for line in lscpu.splitlines() if line.startswith("Model name"))
+        flags = next(line for line in lscpu.splitlines() if line.startswith("Flags"))
+        amx = "AMX-bf16" if "amx_bf16" in flags else "no AMX"
+    except (OSError, StopIteration):
+        model, amx = platform.processor(), "?"
+    import torch
+
+    return (f"{model}, {os.cpu_count()} cores, {amx}, torch {torch.__version__}, "
+            f"load average before the run {os.getloadavg()[0]:.2f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--size", default="640x480", help="WxH of both images")
+    parser.add_argument("--configs", nargs="+", default=VMATCHER + PEERS, help=f"from {VMATCHER + PEERS}")
+    parser.add_argument("--weights", default=None, help="VMatcher checkpoint (default: random weights)")
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+    width, height = map(int, args.size.split("x"))
+    image0, image1, source = load_pair(width, height, "freiburg" if abs(width / height - 4 / 3) < 0.01 else "sceaux")
+    ctx = mp.get_context("spawn")
+    workers, desc, base_rss = {}, {}, {}
+    print(f"# {machine()}")
+    print(f"# images: {source} at {width}x{height}; {args.threads} threads; warm-up {args.warmup}, "
+          f"{args.runs} timed runs, interleaved")
+    for config in args.configs:  # start one at a time (model builds would disturb each other's timing)
+        parent, child = ctx.Pipe()
+        proc = ctx.Process(target=worker, args=(child, config, args.weights, args.threads, image0, image1))
+        proc.start()
+        answer = parent.recv()
+        if answer[0] == "error":
+            print(f"# {config}: cannot build: {answer[1]}")
+            proc.join()
+            continue
+        _, desc[config], base_rss[config] = answer
+        workers[config] = (proc, parent)
+    times: dict[str, list[float]] = {c: [] for c in workers}
+    matches: dict[str, int] = {}
+    for round_ in range(args.warmup + args.runs):
+        for config, (_, conn) in workers.items():
+            if config in matches and matches[config] == "error":
+                continue
+            conn.send("run")
+            answer = conn.recv()
+            if answer[0] == "error":
+                print(f"# {config}: failed: {answer[1]}")
+                matches[config] = "error"
+                continue
+            seconds, matches[config] = answer
+            if round_ >= args.warmup:
+                times[config].append(seconds)
+    rss = {}
+    for config, (proc, conn) in workers.items():
+        conn.send("stop")
+        rss[config] = conn.recv()
+        proc.join()
+    print(f"# load average after the run {os.getloadavg()[0]:.2f}")
+    print_table([c for c in workers if times[c]], times, matches, rss, base_rss, desc)
+    return 0
+
+
+def print_table(configs, times, matches, rss, base_rss, desc) -> None:
+    med = {c: statistics.median(times[c]) for c in configs}
+    print("| configuration | median s | min s | matches | peak RSS MB (after build) |")
+    print("|---|---|---|---|---|")
+    for c in configs:
+        print(f"| {c} | {med[c]:.3f} | {min(times[c]):.3f} | {matches[c]} | {rss[c]:.0f} ({base_rss[c]:.0f}) |")
+    peers = [p for p in PEERS if p in med]
+    ours = [c for c in configs if c.startswith("vmatcher")]
+    if peers and ours:
+        print()
+        print("speed-up of each VMatcher configuration (median peer time / median VMatcher time):")
+        print("| configuration | " + " | ".join(f"vs {p}" for p in peers) + " |")
+        print("|---|" + "---|" * len(peers))
+        for c in ours:
+            print(f"| {c} | " + " | ".join(f"{med[p] / med[c]:.1f}x" for p in peers) + " |")
+    for c in configs:
+        print(f"# {c}: {desc[c]}")
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT))
+    raise SystemExit(main())

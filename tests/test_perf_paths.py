@@ -1,0 +1,213 @@
+"""Every inference fast path gives the plain path's result (issue 5), and bf16 stays close to fp32."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from vmatcher_hloc import load_model
+from vmatcher_hloc.config import CoarseMatchingConfig, FineMatchingConfig, get_config
+from vmatcher_hloc.model import VMatcher
+from vmatcher_hloc.model.backbone import VGGBackbone
+from vmatcher_hloc.model.coarse import CoarseMatching
+from vmatcher_hloc.model.common import channels_first, conv_act, join_halves, map_pair
+from vmatcher_hloc.model.fine import FineMatching, FinePreprocess, _up2, gather_windows, upsampled_windows
+from vmatcher_hloc.model.mamba import MambaVisionMixer, selective_scan
+
+from tests.helpers import FIXTURES
+
+BF16 = dict(device_type="cpu", dtype=torch.bfloat16)
+
+
+def features_with_ties(seed: int, n: int = 2, length: int = 300, width: int = 260) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(seed)
+    f0, f1 = torch.randn(n, length, 256, generator=g), torch.randn(n, width, 256, generator=g)
+    f1[:, 5] = f1[:, 17]  # duplicated columns: exact ties in rows
+    f0[:, 40] = f0[:, 41]  # duplicated rows: exact ties in columns
+    f1[:, 0] = f1[:, 47]  # a border cell tied with an interior one
+    return f0, f1
+
+
+@pytest.mark.parametrize("cached", [True, False])
+@pytest.mark.parametrize("mode", ["full", "opt-fp32", "opt-bf16"])
+def test_chunked_coarse_selection_equals_full_matrix(mode: str, cached: bool) -> None:
+    skip, autocast = mode != "full", mode == "opt-bf16"
+    thresholds = (0.0, 2e-5) if mode == "full" else (-1e9, 0.5)
+    for seed, thr in enumerate(thresholds):
+        cm = CoarseMatching(CoarseMatchingConfig(skip_softmax=skip, fp16matmul=skip, thr=thr), chunk_rows=37,
+                            max_cached=2 ** 26 if cached else 0)
+        f0, f1 = features_with_ties(seed)
+        hw0, hw1 = (15, 20), (13, 20)
+        with torch.autocast(**BF16, enabled=autocast):
+            ref = cm.select(cm.similarity(f0, f1), hw0, hw1)
+            new = cm.select_chunked(f0, f1, hw0, hw1)
+        assert len(ref["i_ids"]) > 20
+        for key in ("b_ids", "i_ids", "j_ids"):
+            assert torch.equal(ref[key], new[key]), (mode, thr, key)
+        if skip:
+            assert torch.equal(ref["mconf"], new["mconf"])
+        else:
+            torch.testing.assert_close(new["mconf"], ref["mconf"], rtol=1e-5, atol=1e-10)
+
+
+def test_chunked_opt_selection_under_heavy_ties() -> None:
+    """Near-constant features (random weights do this) give rows with hundreds of tied bf16 logits."""
+    g = torch.Generator().manual_seed(3)
+    base = torch.randn(6, 256, generator=g) * 4
+    f0 = base[torch.randint(0, 6, (1, 300), generator=g)]
+    f1 = base[torch.randint(0, 6, (1, 260), generator=g)]
+    cm = CoarseMatching(CoarseMatchingConfig(skip_softmax=True, fp16matmul=True, thr=-1e9), chunk_rows=50)
+    with torch.autocast(**BF16):
+        ref = cm.select(cm.similarity(f0, f1), (15, 20), (13, 20))
+        new = cm.select_chunked(f0, f1, (15, 20), (13, 20))
+    assert len(ref["i_ids"]) > 50
+    for key in ("i_ids", "j_ids", "mconf"):
+        assert torch.equal(ref[key], new[key])
+
+
+def test_forward_without_conf_matrix_equals_reference_path() -> None:
+    """Fixture T (real images): VMatcher.forward(return_conf_matrix=False) == the conf_matrix path."""
+    inputs = torch.load(FIXTURES / "parity_T" / "inputs.pt", weights_only=True)
+    for opt in (False, True):
+        matcher = load_model("vmatcher-t", weights=FIXTURES / "parity_T" / "vmatcher_T_random.ckpt", device="cpu",
+                             precision="fp32", opt=opt, thr=5.0 if opt else 0.0, fp16matmul=False)
+        ref = matcher.forward(inputs["diff/image0"], inputs["diff/image1"])
+        new = matcher.forward(inputs["diff/image0"], inputs["diff/image1"], return_conf_matrix=False)
+        assert "conf_matrix" not in new and len(new["i_ids"]) > 10
+        for key in ("b_ids", "i_ids", "j_ids", "idx_l", "idx_r", "m_bids"):
+            assert torch.equal(ref[key], new[key]), key
+        for key in ("mconf", "mkpts0_f", "mkpts1_f"):
+            torch.testing.assert_close(new[key], ref[key], rtol=1e-5, atol=1e-9)
+
+
+@pytest.mark.parametrize("size,pad", [(8, 0), (10, 1)])
+def test_upsampled_windows_equal_windows_of_full_map(size: int, pad: int) -> None:
+    half = torch.randn(2, 8, 12, 16, requires_grad=True)  # coarse grid 3 x 4: every cell touches a border
+    cells = torch.arange(12).repeat(2)
+    b = torch.arange(2).repeat_interleave(12)
+    ref = gather_windows(_up2(half), b, cells, 4, size, 8, pad)
+    new = upsampled_windows(half, b, cells, 4, size, 8, pad)
+    torch.testing.assert_close(new, ref, rtol=0, atol=1e-6)
+    g_ref, = torch.autograd.grad(ref.square().sum(), half)
+    g_new, = torch.autograd.grad(new.square().sum(), half)
+    torch.testing.assert_close(g_new, g_ref, rtol=0, atol=1e-5)
+    half_bf16 = half.detach().bfloat16().contiguous(memory_format=torch.channels_last)
+    assert torch.equal(upsampled_windows(half_bf16, b, cells, 4, size, 8, pad),
+                       gather_windows(_up2(half_bf16), b, cells, 4, size, 8, pad))
+
+
+def test_fine_preprocess_fused_equals_plain() -> None:
+    torch.manual_seed(0)
+    plain = FinePreprocess().eval()
+    for seq in (plain.layer2_outconv2, plain.layer1_outconv2):  # non-trivial BN statistics
+        seq[1].running_mean.uniform_(-0.5, 0.5), seq[1].running_var.uniform_(0.5, 2), seq[1].weight.data.uniform_(0.5, 2)
+    fused = FinePreprocess().eval()
+    fused.load_state_dict(plain.state_dict())
+    fused.fuse()
+    feat_c, x2, x1 = torch.randn(1, 256, 3, 4) / 16, torch.randn(1, 128, 6, 8), torch.randn(1, 64, 12, 16)
+    with torch.no_grad():
+        ref = plain.fine_map(feat_c, x2, x1)
+        torch.testing.assert_close(fused.fine_map(feat_c, x2, x1), ref, rtol=0, atol=1e-4 * ref.abs().max().item())
+
+
+def test_fine_matching_blocks_equal_full_matrices() -> None:
+    torch.manual_seed(0)
+    fm = FineMatching(FineMatchingConfig(), block=37)
+    win0, win1 = torch.randn(100, 64, 64), torch.randn(100, 100, 64)
+    k0, k1 = torch.rand(100, 2) * 100, torch.rand(100, 2) * 100
+    ref = fm(win0, win1, k0, k1, 2.0, 2.0, return_matrices=True)
+    new = fm(win0, win1, k0, k1, 2.0, 2.0, return_matrices=False)
+    assert set(ref) - set(new) == {"conf_matrix_f", "sim_matrix_ff"}
+    for key in new:
+        torch.testing.assert_close(new[key], ref[key], rtol=0, atol=1e-5)
+
+
+def test_fused_conv_act_equals_conv_then_activation() -> None:
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(8, 16, 3, padding=1)
+    x = torch.randn(2, 8, 9, 11)
+    for act, ref_fn in (("relu", F.relu), ("leaky_relu", lambda y: F.leaky_relu(y, 0.01))):
+        with torch.no_grad():
+            ref = ref_fn(conv(x))
+            torch.testing.assert_close(conv_act(conv, x, act), ref, rtol=0, atol=1e-6)
+            with torch.autocast(**BF16):
+                out = conv_act(conv, x.contiguous(memory_format=torch.channels_last), act)
+            assert out.dtype == torch.bfloat16
+            torch.testing.assert_close(out.float(), ref, rtol=0.02, atol=0.05)
+        y = conv_act(conv, x, act)  # autograd: plain ops
+        assert y.requires_grad and torch.equal(y, ref)
+
+
+def reference_mixer(m: MambaVisionMixer, u: torch.Tensor) -> torch.Tensor:
+    """The mixer as first written (token-major projections, two conv1d, dt_proj with its bias)."""
+    xz = m.in_proj(u).transpose(1, 2)
+    x, z = xz.chunk(2, dim=1)
+    x, z = F.silu(m.conv1d_x(x)), F.silu(m.conv1d_z(z))
+    dt_low, B, C = m.x_proj(x.transpose(1, 2)).split([m.cfg.dt_rank, m.cfg.d_state, m.cfg.d_state], dim=-1)
+    dt = m.dt_proj(dt_low)
+    y = selective_scan(x, dt.transpose(1, 2), -torch.exp(m.A_log.float()), B.transpose(1, 2), C.transpose(1, 2),
+                       m.D.float(), delta_bias=m.dt_proj.bias.float(), delta_softplus=True)
+    return m.out_proj(torch.cat([y, z], dim=1).transpose(1, 2))
+
+
+def test_channel_first_mamba_mixer_equals_reference_formulation() -> None:
+    torch.manual_seed(0)
+    mixer = MambaVisionMixer(get_config("vmatcher-t").mamba).eval()
+    u = torch.randn(2, 120, 256)
+    with torch.no_grad():
+        ref = reference_mixer(mixer, u)
+        torch.testing.assert_close(mixer.forward_single(u), ref, rtol=0, atol=1e-5)
+        with torch.autocast(**BF16):
+            out = mixer.forward_single(u)
+        assert (out.float() - ref).abs().max() < 0.05 * ref.abs().max()
+    ug = u.clone().requires_grad_()
+    g_new, = torch.autograd.grad(mixer.forward_single(ug).sum(), ug)
+    g_ref, = torch.autograd.grad(reference_mixer(mixer, ug).sum(), ug)
+    torch.testing.assert_close(g_new, g_ref, rtol=0, atol=1e-5)
+
+
+def test_join_halves_is_a_view_only_for_consecutive_halves() -> None:
+    x = torch.randn(4, 5, 6, 7).contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        joined = join_halves(x[:2], x[2:])
+        assert joined.data_ptr() == x.data_ptr() and torch.equal(joined, x)
+        swapped = join_halves(x[2:], x[:2])
+        assert torch.equal(swapped, torch.cat([x[2:], x[:2]]))
+        gap = join_halves(x[:1], x[2:3])
+        assert torch.equal(gap, torch.cat([x[:1], x[2:3]])) and gap.data_ptr() != x.data_ptr()
+    a, b = map_pair(lambda t: t * 2, torch.ones(1, 3, requires_grad=True), torch.zeros(1, 3))
+    assert a.requires_grad and torch.equal(a, torch.full((1, 3), 2.0)) and torch.equal(b, torch.zeros(1, 3))
+    tokens = torch.randn(2, 50, 8)
+    with torch.no_grad():
+        assert torch.equal(channels_first(tokens), tokens.transpose(1, 2).contiguous())
+
+
+def test_backbone_fused_equals_unfused() -> None:
+    torch.manual_seed(0)
+    plain = VGGBackbone().eval()
+    fused = VGGBackbone().eval()
+    fused.load_state_dict(plain.state_dict())
+    fused.fuse()
+    image = torch.rand(1, 1, 64, 48)
+    with torch.no_grad():
+        ref, out = plain(image), fused(image.contiguous(memory_format=torch.channels_last))
+    for key in ref:
+        torch.testing.assert_close(out[key], ref[key], rtol=0, atol=1e-4)
+
+
+def test_bf16_matches_stay_close_to_fp32() -> None:
+    """Fixture T (real images, but random weights: flat fine-level scores, so only a loose bound):
+    bf16 keeps most coarse matches and reproduces over half of the fp32 matches within 1 px."""
+    inputs = torch.load(FIXTURES / "parity_T" / "inputs.pt", weights_only=True)
+    ckpt = FIXTURES / "parity_T" / "vmatcher_T_random.ckpt"
+    out = {p: load_model("vmatcher-t", weights=ckpt, device="cpu", precision=p, thr=0.0, fp16matmul=False)
+           .match_tensors(inputs["diff/image0"], inputs["diff/image1"]) for p in ("fp32", "bf16")}
+    k0, k1 = out["fp32"]["keypoints0"], out["fp32"]["keypoints1"]
+    b0, b1 = out["bf16"]["keypoints0"], out["bf16"]["keypoints1"]
+    assert len(k0) > 20 and math.isclose(len(b0), len(k0), rel_tol=0.2)
+    coarse = (torch.cdist(k0, b0) <= 4 * math.sqrt(2)).any(1).float().mean()  # same coarse cell in image 0
+    dist = torch.cdist(k0, b0) + torch.cdist(k1, b1)  # a match is reproduced if both ends are within 1 px
+    assert coarse >= 0.8 and (dist.min(1).values <= 1.0).float().mean() >= 0.5, coarse
