@@ -30,6 +30,11 @@ import time
 import warnings
 from pathlib import Path
 
+# Two OpenMP runtimes share this process (torch's and the one numba's scan kernel uses); with their default
+# spin-waiting, idle workers of one starve the other on a small or shared CPU (measured here: 2-4x slower
+# forwards). Passive waiting must be chosen before torch is imported.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,6 +72,7 @@ def build(config: str, weights: str | None):
     """-> (callable(image0, image1) -> number of matches, description)."""
     import torch
 
+    torch.manual_seed(0)  # the same random weights in every run
     family, *rest = config.split("-")
     precision = rest[-1]
     if family == "vmatcher":

@@ -14,11 +14,17 @@ the coarse threshold defaults to "all mutual nearest neighbours" (``--thr`` over
 from __future__ import annotations
 
 import argparse
+import inspect
 import os
 import sys
 import time
 import warnings
 from pathlib import Path
+
+# Two OpenMP runtimes share this process (torch's and the one numba's scan kernel uses); with their default
+# spin-waiting, idle workers of one starve the other on a small or shared CPU (measured here: 2-4x slower
+# forwards). Passive waiting must be chosen before torch is imported.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np
 import torch
@@ -90,18 +96,19 @@ class StageLabels:
 
 def profile_forward(matcher, image0: torch.Tensor, image1: torch.Tensor, runs: int = 3) -> dict[str, float]:
     """ms per forward of each stage (profiler) and of the whole forward ('total', timed without profiler)."""
-    matcher.forward(image0, image1, return_conf_matrix=False)  # warm-up
+    kwargs = {"return_conf_matrix": False} if "return_conf_matrix" in inspect.signature(matcher.forward).parameters else {}
+    matcher.forward(image0, image1, **kwargs)  # warm-up
     walls = []
     for _ in range(runs):
         start = time.perf_counter()
-        out = matcher.forward(image0, image1, return_conf_matrix=False)
+        out = matcher.forward(image0, image1, **kwargs)
         walls.append(time.perf_counter() - start)
     labels = StageLabels(matcher.net)
     try:
         with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
             for _ in range(runs):
                 with torch.profiler.record_function("forward"):
-                    matcher.forward(image0, image1, return_conf_matrix=False)
+                    matcher.forward(image0, image1, **kwargs)
     finally:
         labels.remove()
     totals = {e.key: e.cpu_time_total / 1e3 / runs for e in prof.key_averages() if e.key in STAGES + ("forward",)}
@@ -127,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     thr = args.thr if args.thr is not None else (-1e4 if args.opt else 0.0)
+    torch.manual_seed(0)  # the same random weights in every run
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         matcher = load_model(args.model, weights=args.weights, device="cpu", precision=args.precision,
@@ -138,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     columns = list(STAGES) + ["other", "total"]
     mode = "Opt" if args.opt else "full"
     print(f"{args.model} {mode} {args.precision}, {torch.get_num_threads()} threads, ms per pair "
-          f"(selective_scan is part of mamba_v/mamba_v_s; weights: {args.weights or 'random'})")
+          f"(selective_scan is part of mamba_v/mamba_v_s; weights: {args.weights or 'random'}; "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}; load average {os.getloadavg()[0]:.1f})")
     print("| size | matches | " + " | ".join(columns) + " |")
     print("|" + "---|" * (len(columns) + 2))
     for size, r in rows:

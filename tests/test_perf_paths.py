@@ -13,7 +13,7 @@ from vmatcher_hloc.config import CoarseMatchingConfig, FineMatchingConfig, get_c
 from vmatcher_hloc.model import VMatcher
 from vmatcher_hloc.model.backbone import VGGBackbone
 from vmatcher_hloc.model.coarse import CoarseMatching
-from vmatcher_hloc.model.common import channels_first, conv_act, join_halves, map_pair
+from vmatcher_hloc.model.common import channels_first, conv_act, conv_add, join_halves, map_pair
 from vmatcher_hloc.model.fine import FineMatching, FinePreprocess, _up2, gather_windows, upsampled_windows
 from vmatcher_hloc.model.mamba import MambaVisionMixer, selective_scan
 
@@ -211,3 +211,18 @@ def test_bf16_matches_stay_close_to_fp32() -> None:
     coarse = (torch.cdist(k0, b0) <= 4 * math.sqrt(2)).any(1).float().mean()  # same coarse cell in image 0
     dist = torch.cdist(k0, b0) + torch.cdist(k1, b1)  # a match is reproduced if both ends are within 1 px
     assert coarse >= 0.8 and (dist.min(1).values <= 1.0).float().mean() >= 0.5, coarse
+
+
+def test_fused_conv_add_equals_conv_plus_other() -> None:
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(64, 128, 1, bias=False)
+    x, other = torch.randn(2, 64, 12, 16), torch.randn(2, 128, 12, 16)
+    kept = other.clone()
+    with torch.no_grad():
+        ref = conv(x) + other
+        torch.testing.assert_close(conv_add(conv, x, other), ref, rtol=0, atol=1e-5)
+        with torch.autocast(**BF16):
+            out = conv_add(conv, x.contiguous(memory_format=torch.channels_last),
+                           other.bfloat16().contiguous(memory_format=torch.channels_last))
+    assert torch.equal(other, kept) and out.dtype == torch.bfloat16
+    torch.testing.assert_close(out.float(), ref, rtol=0.02, atol=0.05)

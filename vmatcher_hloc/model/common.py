@@ -87,15 +87,34 @@ def _has_fused_conv() -> bool:
 _FUSED_CONV = _has_fused_conv()
 
 
+def _fused_dtype(x: Tensor) -> torch.dtype | None:
+    """The dtype a fused oneDNN conv runs in here, or None where the plain ops must run (autograd, GPU)."""
+    if not _FUSED_CONV or x.device.type != "cpu" or torch.is_grad_enabled():
+        return None
+    dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
+    return dtype if dtype in (torch.float32, torch.bfloat16) else None
+
+
 def conv_act(conv: nn.Conv2d, x: Tensor, act: str = "relu", slope: float = 0.01) -> Tensor:
     """``act(conv(x))`` for ``act`` in relu / leaky_relu; one oneDNN kernel (conv with the activation as a
     post-op: the same values, one pass less over the output) at CPU inference, plain ops otherwise."""
-    if _FUSED_CONV and x.device.type == "cpu" and not torch.is_grad_enabled() and conv.padding_mode == "zeros":
-        dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
-        if dtype in (torch.float32, torch.bfloat16):
-            bias = conv.bias.to(dtype) if conv.bias is not None else None
-            return torch.ops.mkldnn._convolution_pointwise(
-                x.to(dtype), conv.weight.to(dtype), bias, conv.padding, conv.stride, conv.dilation, conv.groups,
-                act, [slope] if act == "leaky_relu" else [], "")
+    dtype = _fused_dtype(x)
+    if dtype is not None and conv.padding_mode == "zeros":
+        bias = conv.bias.to(dtype) if conv.bias is not None else None
+        return torch.ops.mkldnn._convolution_pointwise(
+            x.to(dtype), conv.weight.to(dtype), bias, conv.padding, conv.stride, conv.dilation, conv.groups,
+            act, [slope] if act == "leaky_relu" else [], "")
     y = conv(x)
     return F.relu(y) if act == "relu" else F.leaky_relu(y, slope)
+
+
+def conv_add(conv: nn.Conv2d, x: Tensor, other: Tensor) -> Tensor:
+    """``conv(x) + other``; one oneDNN kernel (the sum as a post-op) at CPU inference."""
+    dtype = _fused_dtype(x)
+    if dtype is not None and conv.padding_mode == "zeros" and other.shape == (x.shape[0], conv.out_channels,
+                                                                              *x.shape[2:]):
+        bias = conv.bias.to(dtype) if conv.bias is not None else None
+        return torch.ops.mkldnn._convolution_pointwise.binary(
+            x.to(dtype), other.to(dtype), conv.weight.to(dtype), bias, conv.padding, conv.stride, conv.dilation,
+            conv.groups, "add", None, None, [], None)
+    return conv(x) + other

@@ -9,7 +9,7 @@ from torch import nn
 
 from ..config import FineMatchingConfig
 from .backbone import fuse_conv_bn
-from .common import GridSize, conv_act, map_pair, tokens_to_map
+from .common import GridSize, conv_act, conv_add, map_pair, tokens_to_map
 
 
 def conv1x1(cin: int, cout: int) -> nn.Conv2d:
@@ -93,8 +93,8 @@ class FinePreprocess(nn.Module):
     def half_map(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor) -> torch.Tensor:
         """The fine map before its last up2: (B, 64, H/2, W/2)."""
         c = _up2(self.layer3_outconv(feat_c))
-        x2 = _up2(conv_bn_leaky_conv(self.layer2_outconv2, self.layer2_outconv(feats_x2) + c))
-        return conv_bn_leaky_conv(self.layer1_outconv2, self.layer1_outconv(feats_x1) + x2)
+        x2 = _up2(conv_bn_leaky_conv(self.layer2_outconv2, conv_add(self.layer2_outconv, feats_x2, c)))
+        return conv_bn_leaky_conv(self.layer1_outconv2, conv_add(self.layer1_outconv, feats_x1, x2))
 
     def fine_map(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor) -> torch.Tensor:
         """The full-resolution fine map (B, 64, H, W) (the windows are taken without building it)."""

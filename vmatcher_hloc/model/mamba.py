@@ -13,20 +13,18 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import MambaConfig
-from .common import _FUSED_CONV, GridSize, channels_first, map_pair
+from .common import GridSize, _fused_dtype, channels_first, map_pair
 from .scan import selective_scan
 
 
 def depthwise_conv_silu(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """SiLU(depthwise 'same' conv1d) of (B, C, L) with a (C, 1, k) weight, no bias; one oneDNN kernel
     (conv with the SiLU post-op) at CPU inference."""
-    if _FUSED_CONV and x.device.type == "cpu" and not torch.is_grad_enabled():
-        dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
-        if dtype in (torch.float32, torch.bfloat16):
-            pad = [0, weight.shape[-1] // 2]
-            return torch.ops.mkldnn._convolution_pointwise(
-                x.to(dtype).unsqueeze(2), weight.to(dtype).unsqueeze(2), None, pad, [1, 1], [1, 1],
-                weight.shape[0], "swish", [], "").squeeze(2)
+    dtype = _fused_dtype(x)
+    if dtype is not None:
+        return torch.ops.mkldnn._convolution_pointwise(
+            x.to(dtype).unsqueeze(2), weight.to(dtype).unsqueeze(2), None, [0, weight.shape[-1] // 2], [1, 1],
+            [1, 1], weight.shape[0], "swish", [], "").squeeze(2)
     return F.silu(F.conv1d(x, weight, padding=weight.shape[-1] // 2, groups=weight.shape[0]))
 
 
