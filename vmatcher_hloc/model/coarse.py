@@ -112,8 +112,8 @@ class CoarseMatching(nn.Module):
         Opt mode gives exactly the ids and ``mconf`` of the full path (same logits, same tie rules). Full
         mode ranks score = (2 sim - lse_S) - lse_L = log conf; it equals the full path except where conf
         values tie only after rounding. Pass 1: column maxima (and the log-normalisers); pass 2: the
-        mutual test, on the rows whose maximum is some column's maximum. Pass 1's blocks are kept for
-        pass 2 when the matrix has at most ``max_cached`` entries, else recomputed.
+        mutual test, on the rows whose maximum is some column's maximum. Full mode keeps pass 1's blocks
+        for pass 2 when the matrix has at most ``max_cached`` entries, else recomputes them.
         """
         cfg, length, rows = self.cfg, feat0.shape[1], self.chunk_rows
         full = not cfg.skip_softmax
@@ -136,10 +136,12 @@ class CoarseMatching(nn.Module):
                     row_lse.append(_logsumexp_rows(sim))
                 return 2 * sim - row_lse[k][:, None]
 
-            col_max = None
+            col_max, row_max = None, []
             for k in range(len(starts)):  # pass 1
                 value = block(k)
                 col_max = value.amax(0) if col_max is None else torch.maximum(col_max, value.amax(0))
+                if not full:  # Opt: the row maxima are final already
+                    row_max.append(value.amax(1))
                 if cache:
                     blocks.append(value)
             col_norm = col_lse.result() if full else None
@@ -148,25 +150,34 @@ class CoarseMatching(nn.Module):
             # in Opt mode, columns at or below the threshold (score == col_best > thr)
             keep = valid1 if full else valid1 & (col_best.float() > cfg.thr)
             col_best = torch.where(keep, col_best, torch.nan)
-            for k, start in enumerate(starts):  # pass 2
-                value = blocks[k] if cache else block(k)
-                score = value - col_norm if full else value
-                row_max = score.amax(1)
-                cand = (valid0[start:start + rows] & torch.isin(row_max, col_best)).nonzero()[:, 0]
-                sub = score[cand]
-                mask = (sub == row_max[cand, None]) & (sub == col_best)
-                found, j = mask.max(1)  # the first j of each row, as in select()
-                i, j = cand[found], j[found]
+            for k, start in enumerate(starts):  # pass 2, on the rows whose maximum is some column's maximum
+                if full:
+                    value = blocks[k] if cache else block(k)
+                    score = value - col_norm
+                    top = score.amax(1)
+                else:
+                    top = row_max[k]
+                cand = (valid0[start:start + rows] & torch.isin(top, col_best)).nonzero()[:, 0]
+                if not len(cand):
+                    continue
+                # Opt: recompute the block (same shape: the same bits; a GEMM of fewer rows may round differently)
+                sub = (score if full else block(k))[cand]
+                found, j = ((sub == top[cand, None]) & (sub == col_best)).max(1)  # first j per row, as select()
+                hit = found.nonzero()[:, 0]
+                i, j = cand[hit], j[hit]
                 if full:  # conf = softmax over L * softmax over S at (i, j)
                     sim = (value[i, j] + row_lse[k][i]) / 2
                     conf = (sim - row_lse[k][i]).exp() * (sim - col_norm[j]).exp()
                     above = conf > cfg.thr
                     i, j, conf = i[above], j[above], conf[above]
                 else:
-                    conf = value[i, j].float()
+                    conf = sub[hit, j].float()
                 out["b_ids"].append(torch.full_like(i, b))
                 for key, v in (("i_ids", i + start), ("j_ids", j), ("mconf", conf)):
                     out[key].append(v)
+        if not out["b_ids"]:
+            empty = feat0.new_zeros(0, dtype=torch.long)
+            return {"b_ids": empty, "i_ids": empty, "j_ids": empty, "mconf": feat0.new_zeros(0)}
         return {k: torch.cat(v) for k, v in out.items()}
 
     def forward(self, feat0: torch.Tensor, feat1: torch.Tensor, hw0_i: GridSize, hw0_c: GridSize,
