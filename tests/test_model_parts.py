@@ -72,28 +72,33 @@ def test_rotary_rotate_half() -> None:
     assert torch.allclose(y.norm(dim=-1), x.norm(dim=-1), atol=1e-4)
 
 
-def test_double_dt_bias_quirk() -> None:
-    """The scan gets dt_proj(x) (bias included) and delta_bias=b again: Δ = softplus(W x + 2 b)."""
-    net = VMatcher(get_config("vmatcher-t")).eval()
-    mixer = net.vim_layers[0].model
-    captured = {}
-    import vmatcher_hloc.model.mamba as mamba_module
+def _mixer_reference(mixer, u: torch.Tensor, bias_times: int) -> torch.Tensor:
+    """Spec §5.4 written out: dt = dt_proj(dt_low) (bias included), scan adds delta_bias = b again."""
+    import torch.nn.functional as F
+    from vmatcher_hloc.model.scan import selective_scan_ref
 
-    original = mamba_module.selective_scan
+    xz = mixer.in_proj(u).transpose(1, 2)
+    x, z = xz.chunk(2, dim=1)
+    x = F.silu(F.conv1d(x, mixer.conv1d_x.weight, padding=1, groups=128))
+    z = F.silu(F.conv1d(z, mixer.conv1d_z.weight, padding=1, groups=128))
+    dt_low, B, C = mixer.x_proj(x.transpose(1, 2)).split([16, 16, 16], dim=-1)
+    dt = mixer.dt_proj(dt_low).transpose(1, 2)
+    bias = mixer.dt_proj.bias if bias_times == 2 else torch.zeros_like(mixer.dt_proj.bias)
+    y = selective_scan_ref(x, dt, -torch.exp(mixer.A_log), B.transpose(1, 2), C.transpose(1, 2), mixer.D,
+                           delta_bias=bias, delta_softplus=True)
+    return mixer.out_proj(torch.cat([y, z], dim=1).transpose(1, 2))
 
-    def spy(u, delta, A, B, C, D, delta_bias=None, delta_softplus=True, **kw):
-        captured.update(delta=delta, bias=delta_bias)
-        return original(u, delta, A, B, C, D, delta_bias=delta_bias, delta_softplus=delta_softplus, **kw)
 
-    mamba_module.selective_scan = spy
-    try:
-        with torch.no_grad():
-            mixer.forward_single(torch.randn(1, 20, 256))
-    finally:
-        mamba_module.selective_scan = original
-    assert torch.equal(captured["bias"], mixer.dt_proj.bias.float())
-    # delta already contains the bias once: removing it leaves W x
-    assert not torch.allclose(captured["delta"], captured["delta"] - mixer.dt_proj.bias[None, :, None])
+def test_mixer_follows_spec_with_double_dt_bias() -> None:
+    """Δ = softplus(W·dt_low + 2·b_dt) (bias added twice, quirk) and [y; SiLU(conv(z))] concatenated."""
+    torch.manual_seed(0)
+    mixer = VMatcher(get_config("vmatcher-t")).vim_layers[0].model.eval()
+    u = torch.randn(1, 40, 256)
+    with torch.no_grad():
+        ours = mixer.forward_single(u)
+        twice, once = _mixer_reference(mixer, u, 2), _mixer_reference(mixer, u, 1)
+    torch.testing.assert_close(ours, twice, atol=1e-5, rtol=1e-4)
+    assert (ours - once).abs().max() > 50 * (ours - twice).abs().max() + 1e-5  # the quirk is visible
 
 
 def test_gather_windows_equals_unfold() -> None:
