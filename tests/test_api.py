@@ -39,9 +39,9 @@ def image_files(tmp_path):
 
 
 def test_random_init_warns_loudly() -> None:
+    assert vmatcher_hloc.api.resolve_weights("vmatcher-b", None) is None  # nothing shipped for B
     with pytest.warns(UserWarning, match="RANDOM weights"):
-        m = vmatcher_hloc.load_model("vmatcher-t", weights=None, precision="fp32", device="cpu") \
-            if vmatcher_hloc.api.resolve_weights("vmatcher-t", None) is None else pytest.skip("weights shipped")
+        m = vmatcher_hloc.load_model("vmatcher-b", weights=None, precision="fp32", device="cpu")
     assert m.weights == "random"
 
 
