@@ -82,7 +82,8 @@ class CoarseMatching(nn.Module):
         """sim in fp32 (``as_float``), or in the product's dtype (bf16 values compare like their fp32 copies)."""
         context = nullcontext() if self.cfg.fp16matmul else torch.autocast(f0.device.type, enabled=False)
         with context:
-            sim = torch.einsum("nlc,nsc->nls", f0, f1) / self.cfg.dsmax_temperature
+            # bmm: einsum / matmul compute this product transposed and copy it back (slow for wide S)
+            sim = torch.bmm(f0, f1.transpose(1, 2)) / self.cfg.dsmax_temperature
         return sim.float() if as_float else sim
 
     def similarity(self, feat0: torch.Tensor, feat1: torch.Tensor) -> torch.Tensor:

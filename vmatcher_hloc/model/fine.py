@@ -142,14 +142,14 @@ class FineMatching(nn.Module):
         """-> conf_matrix_f (M, WW, WW): dual softmax cropped to image 1's central window, and
         sim_matrix_ff (M, WW, (W+2)^2): the last ``slicedim`` channels' similarity for stage 2."""
         d = self.cfg.local_regress_slicedim
-        sim_ff = torch.einsum("mlc,mrc->mlr", win0[..., -d:], win1[..., -d:] / d ** 0.5).float()
+        sim_ff = torch.bmm(win0[..., -d:], (win1[..., -d:] / d ** 0.5).transpose(1, 2)).float()
         return self._conf_f(win0, win1), sim_ff
 
     def _conf_f(self, win0: torch.Tensor, win1: torch.Tensor) -> torch.Tensor:
         m, ww, c = win0.shape
         w, d = self.cfg.fine_window_size, self.cfg.local_regress_slicedim
         f0, f1 = win0[..., :-d] / c ** 0.5, win1[..., :-d] / c ** 0.5  # divided by sqrt(C), not sqrt(C - d) (quirk)
-        sim_f = torch.einsum("mlc,mrc->mlr", f0, f1).float()
+        sim_f = torch.bmm(f0, f1.transpose(1, 2)).float()
         conf_f = sim_f.softmax(1) * sim_f.softmax(2)
         return conf_f.reshape(m, ww, w + 2, w + 2)[..., 1:-1, 1:-1].reshape(m, ww, ww)
 
@@ -164,7 +164,7 @@ class FineMatching(nn.Module):
                              .flatten(1).argmax(1) for k in range(0, len(win0), self.block)])
             idx_l = torch.div(idx, win0.shape[1], rounding_mode="floor")
             rows = win0[torch.arange(len(win0), device=win0.device), idx_l, -d:].float()
-            sim_ff = torch.einsum("mlc,mrc->mlr", rows[:, None], win1[..., -d:].float() / d ** 0.5)
+            sim_ff = torch.bmm(rows[:, None], (win1[..., -d:].float() / d ** 0.5).transpose(1, 2))
         return idx, sim_ff
 
     def local_expectation(self, sim_ff: torch.Tensor, idx_l: torch.Tensor, idx_r: torch.Tensor) -> torch.Tensor:
