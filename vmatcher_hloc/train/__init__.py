@@ -62,7 +62,10 @@ def _run(args: argparse.Namespace) -> int:
 
 def add_subcommands(subparsers) -> None:
     p = subparsers.add_parser("train", help="train VMatcher, or export trained weights",
-                              description=__doc__.split("\n\n")[1] if "\n\n" in __doc__ else None,
+                              description="Train VMatcher from a YAML config (resumable), or export a "
+                                          "training checkpoint as shippable fp16 weights:\n"
+                                          "  vmatcher-hloc train --config CONFIG [--resume CKPT]\n"
+                                          "  vmatcher-hloc train export CKPT OUT.pt",
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("action", nargs="?", choices=["run", "export"], default="run")
     p.add_argument("paths", nargs="*", help="export: CKPT OUT")
