@@ -9,7 +9,6 @@ seed: 66
 threads: 2
 precision: bf16
 channels_last: true
-fast_scan: true
 convs_fp32: true      # bf16 conv backward is slow on CPU: convs fp32, Mamba/MLP/attention bf16
 data:
   kind: homography

@@ -11,9 +11,8 @@ from torch.utils.data import default_collate
 
 from vmatcher_hloc.config import get_config
 from vmatcher_hloc.train.datasets import HomographyConfig, HomographyDataset, MegaDepthDataset
-from vmatcher_hloc.train.forward import training_forward, use_training_scan
+from vmatcher_hloc.train.forward import training_forward
 from vmatcher_hloc.train.losses import total_loss
-from vmatcher_hloc.train.scan import chunked_selective_scan, fast_selective_scan, reference_scan
 from vmatcher_hloc.train.supervision import coarse_supervision, fine_supervision
 
 
@@ -78,22 +77,6 @@ def test_megadepth_layout_sample(tmp_path):
     assert not s["mask0"].flatten()[spv["spv_i_ids"]].logical_not().any()  # no GT in padding
 
 
-def test_fast_scan_matches_reference_with_gradients():
-    torch.manual_seed(0)
-    b, d, n, length = 1, 8, 4, 37
-    args = [torch.randn(b, d, length), torch.randn(b, d, length) * 0.5, -torch.rand(d, n) * 5 - 0.5,
-            torch.randn(b, n, length), torch.randn(b, n, length), torch.rand(d), torch.randn(d) * 0.3]
-    outs = []
-    for fn in (reference_scan, fast_selective_scan, chunked_selective_scan):
-        xs = [a.clone().requires_grad_() for a in args]
-        y = fn(*xs[:6], delta_bias=xs[6], delta_softplus=True)
-        (y * torch.linspace(-1, 1, length)).sum().backward()
-        outs.append([y.detach()] + [x.grad for x in xs])
-    for other in outs[1:]:
-        for a, b_ in zip(outs[0], other):
-            assert torch.allclose(a, b_, atol=1e-4, rtol=1e-4)
-
-
 def _tiny_net():
     from vmatcher_hloc.model import VMatcher
 
@@ -102,7 +85,6 @@ def _tiny_net():
 
 
 def test_a_few_steps_on_one_pair_reduce_the_loss():
-    use_training_scan()
     net = _tiny_net()
     ds = HomographyDataset([_texture(seed=3)], HomographyConfig(size=(48, 48), photometric=False), length=1)
     batch = default_collate([ds[0]])

@@ -10,14 +10,6 @@ import torch
 from .supervision import coarse_supervision, fine_supervision
 
 
-def use_training_scan() -> None:
-    """Route the model's Mamba mixers to the Numba scan with a hand-written backward (fast on CPU)."""
-    from ..model import mamba
-    from .scan import fast_selective_scan
-
-    mamba.selective_scan = fast_selective_scan
-
-
 def masked_similarity(net, feat0: torch.Tensor, feat1: torch.Tensor, mask0: torch.Tensor | None,
                       mask1: torch.Tensor | None) -> torch.Tensor:
     """Coarse dual-softmax; padded cells (``mask*`` False) get logits -1e9 as in the reference."""

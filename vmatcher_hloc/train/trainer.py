@@ -28,7 +28,7 @@ from ..config import get_config
 from ..errors import VMatcherError
 from .datasets import HomographyConfig, HomographyDataset, load_sources
 from .evaluation import corner_error, estimate_homography, pose_auc
-from .forward import convs_in_fp32, training_forward, use_training_scan
+from .forward import convs_in_fp32, training_forward
 from .losses import LossConfig, total_loss
 
 logger = logging.getLogger(__name__)
@@ -116,7 +116,6 @@ class TrainConfig:
     precision: str = "bf16"  # bf16 | fp16 | fp32 (autocast dtype; fp16 only on CUDA)
     channels_last: bool = True
     device: str = "cpu"
-    fast_scan: bool = True
     convs_fp32: bool = True  # under bf16 autocast on CPU: convs in fp32 (bf16 conv backward is slow)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -232,8 +231,6 @@ class Trainer:
         base = Path(config_path).resolve().parent.parent if config_path else Path.cwd()
         self.run_dir = Path(cfg.run_dir) if Path(cfg.run_dir).is_absolute() else (base / cfg.run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        if cfg.fast_scan:
-            use_training_scan()
         from ..model import VMatcher
 
         self.net = VMatcher(get_config(cfg.model, **cfg.model_overrides)).to(cfg.device).train()
