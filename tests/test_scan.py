@@ -308,3 +308,25 @@ def test_numba_thread_split_is_exact():
         outs.append(out)
     assert all(np.array_equal(outs[0], o) for o in outs[1:])
     assert rel_err(torch.from_numpy(outs[0]), REF(**x)) < 1e-5
+
+
+def test_chunked_under_bf16_autocast_accumulates_in_fp32_and_backprops():
+    """Training runs the scan inside a bf16 autocast region: the chunked path must not let autocast
+    turn its fp32 products into bf16 (regression: backward crashed on a bf16 gradient)."""
+    torch.manual_seed(0)
+    b, d, n, length = 2, 16, 4, 50
+    u = torch.randn(b, d, length).bfloat16().requires_grad_()
+    delta = (torch.randn(b, d, length) * 0.5).bfloat16().requires_grad_()
+    A = -torch.rand(d, n) * 3 - 0.5
+    B = torch.randn(b, n, length).bfloat16().requires_grad_()
+    C = torch.randn(b, n, length).bfloat16().requires_grad_()
+    D = torch.rand(d)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = scan.selective_scan(u, delta, A, B, C, D, delta_bias=torch.zeros(d), delta_softplus=True,
+                                impl="chunked")
+    y.float().sum().backward()
+    ref = scan.selective_scan_ref(u.float(), delta.float(), A, B.float(), C.float(), D, delta_bias=torch.zeros(d),
+                                  delta_softplus=True)
+    assert y.dtype == torch.bfloat16
+    assert (y.float() - ref).abs().max() <= 0.01 * ref.abs().max()  # bf16 output rounding only
+    assert all(t.grad is not None and torch.isfinite(t.grad.float()).all() for t in (u, delta, B, C))

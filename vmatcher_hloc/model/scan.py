@@ -286,7 +286,7 @@ class _ChunkedScan(torch.autograd.Function):
     def backward(ctx, gy: Tensor):
         dt, u, A, B, C, hs, H0 = ctx.saved_tensors
         T, b, nc, d = dt.shape
-        gy = gy.contiguous()
+        gy = gy.to(dt.dtype).contiguous()
         dtu = dt * u
         Cx = C.unsqueeze(-2)
 
@@ -339,8 +339,9 @@ def selective_scan_chunked(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Te
     T = chunk or _chunk_len(l)
     nc = -(-l // T)
     dt = _delta(delta, delta_bias, delta_softplus, dtype)  # zero-padded after softplus: a = 1, x = 0 there
-    y = _ChunkedScan.apply(_to_chunks(dt, T, nc), _to_chunks(uf, T, nc), A.to(dtype),
-                           _to_chunks(B.to(dtype), T, nc), _to_chunks(C.to(dtype), T, nc))
+    with torch.autocast(u.device.type, enabled=False):  # fp32 accumulation even inside an autocast region
+        y = _ChunkedScan.apply(_to_chunks(dt, T, nc), _to_chunks(uf, T, nc), A.to(dtype),
+                               _to_chunks(B.to(dtype), T, nc), _to_chunks(C.to(dtype), T, nc))
     y = y.permute(1, 3, 2, 0).reshape(b, d, nc * T)[..., :l]
     if D is not None:
         y = y + uf * D.to(dtype)[:, None]
