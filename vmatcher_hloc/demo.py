@@ -69,12 +69,12 @@ def run_demo(args: argparse.Namespace) -> int:
         print("  NOTE: random weights - these numbers only show the plumbing works.")
     correct = np.where(np.isfinite(errors), errors <= 3, False)
     canvas = draw_matches(cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), cv2.cvtColor(right, cv2.COLOR_RGB2GRAY),
-                          result["keypoints0"], result["keypoints1"], correct)
+                          result["keypoints0"], result["keypoints1"], correct, max_lines=300)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), canvas):
         raise ValueError(f"cannot write picture {out}")
-    print(f"  picture (green: within 3 px of GT, red: wrong or no GT): {out}")
+    print(f"  picture ({min(300, len(errors))} of the matches; green: within 3 px of GT, red: wrong or no GT): {out}")
     return 0
 
 
