@@ -14,6 +14,7 @@ nearest neighbour (the most fine-stage work). Example (the README table):
     MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=17179869184 \\
         python benchmarks/bench_matchers.py --size 640x480 --runs 5
     python benchmarks/bench_matchers.py --size 1184x888 --runs 3 --configs vmatcher-t-opt-bf16 vmatcher-b-opt-bf16
+    python benchmarks/bench_matchers.py --fidelity --weights vmatcher_hloc/weights/vmatcher-t_homography.pt
 """
 
 from __future__ import annotations
@@ -151,6 +152,37 @@ def worker(conn, config: str, weights: str | None, threads: int, image0, image1)
             conn.send(("error", f"{type(err).__name__}: {str(err).splitlines()[0]}"))
 
 
+def fidelity(weights: str | None, image0, image1, source: str, threads: int) -> int:
+    """Share of the fp32 matches that bf16 reproduces within 1 px (both ends), same weights and pair."""
+    import torch
+
+    from vmatcher_hloc import load_model
+
+    torch.set_num_threads(threads)
+    a, b = (torch.from_numpy(x)[None, None] for x in (image0, image1))
+    print(f"# VMatcher-T, weights {weights or 'random'}, {source} at {tuple(a.shape[-2:])} (H, W)")
+    print("| mode | fp32 matches | bf16 matches | fp32 matches reproduced within 1 px |")
+    print("|---|---|---|---|")
+    for name, opt, overrides in (("full", False, {}), ("Opt", True, {}),
+                                 ("Opt, similarity in fp32 (fp16matmul=False)", True, {"fp16matmul": False})):
+        out = {}
+        for precision in ("fp32", "bf16"):
+            torch.manual_seed(0)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                matcher = load_model("vmatcher-t", weights=weights, device="cpu", precision=precision, opt=opt,
+                                     **overrides)
+            out[precision] = matcher.match_tensors(a, b)
+        k0, k1 = out["fp32"]["keypoints0"], out["fp32"]["keypoints1"]
+        b0, b1 = out["bf16"]["keypoints0"], out["bf16"]["keypoints1"]
+        if len(k0) and len(b0):
+            near = ((torch.cdist(k0, b0) <= 1) & (torch.cdist(k1, b1) <= 1)).any(1).float().mean().item()
+        else:
+            near = float("nan")
+        print(f"| {name} | {len(k0)} | {len(b0)} | {near:.1%} |")
+    return 0
+
+
 def machine() -> str:
     try:
         lscpu = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
@@ -173,9 +205,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--fidelity", action="store_true",
+                        help="instead of timing: how many fp32 matches of VMatcher-T bf16 reproduces (--weights)")
     args = parser.parse_args(argv)
     width, height = map(int, args.size.split("x"))
-    image0, image1, source = load_pair(width, height, "freiburg" if abs(width / height - 4 / 3) < 0.01 else "sceaux")
+    pair = "freiburg" if width <= 640 else "sceaux"  # the TUM frames are 640x480: no upsampling
+    image0, image1, source = load_pair(width, height, pair)
+    if args.fidelity:
+        return fidelity(args.weights, image0, image1, source, args.threads)
     ctx = mp.get_context("spawn")
     workers, desc, base_rss = {}, {}, {}
     print(f"# {machine()}")
