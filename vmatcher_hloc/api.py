@@ -55,6 +55,12 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     return precision
 
 
+def channels_last_pays(device: torch.device, precision: str) -> torch.memory_format:
+    """NHWC for the convs on the CPU (oneDNN's fast layout: bf16 and also ~10% for fp32) and for bf16."""
+    fast = device.type == "cpu" or precision == "bf16"
+    return torch.channels_last if fast else torch.contiguous_format
+
+
 class Matcher:
     """A ready-to-use VMatcher: eval mode, BN fused, on its device, with its precision policy.
 
@@ -73,7 +79,7 @@ class Matcher:
         return torch.autocast(self.device.type, dtype=_DTYPES[self.precision])
 
     def _memory_format(self) -> torch.memory_format:
-        return torch.channels_last if self.precision == "bf16" else torch.contiguous_format
+        return channels_last_pays(self.device, self.precision)
 
     @torch.inference_mode()
     def forward(self, image0: torch.Tensor, image1: torch.Tensor, return_conf_matrix: bool = True) -> dict[str, Any]:
@@ -147,8 +153,7 @@ def load_model(name: str = "vmatcher-t", weights: str | os.PathLike | None = Non
     if fuse:
         net.fuse()
     net.to(dev)
-    if prec == "bf16":
-        net.to(memory_format=torch.channels_last)
+    net.to(memory_format=channels_last_pays(dev, prec))
     if dev.type == "cuda" and prec == "fp32":
         torch.backends.cuda.matmul.allow_tf32 = False
         torch.backends.cudnn.allow_tf32 = False
