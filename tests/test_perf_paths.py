@@ -12,6 +12,7 @@ from vmatcher_hloc import load_model
 from vmatcher_hloc.config import CoarseMatchingConfig, FineMatchingConfig, get_config
 from vmatcher_hloc.model import VMatcher
 from vmatcher_hloc.model.backbone import VGGBackbone
+from vmatcher_hloc.model.blocks import Block, use_fused_add_norm
 from vmatcher_hloc.model.coarse import CoarseMatching
 from vmatcher_hloc.model.common import channels_first, conv_act, conv_add, join_halves, map_pair
 from vmatcher_hloc.model.fine import FineMatching, FinePreprocess, _up2, gather_windows, upsampled_windows
@@ -141,6 +142,10 @@ def test_fused_conv_act_equals_conv_then_activation() -> None:
         assert y.requires_grad and torch.equal(y, ref)
 
 
+def build_block(kind: str) -> Block:
+    return Block(kind, get_config("vmatcher-t")).eval()
+
+
 def reference_mixer(m: MambaVisionMixer, u: torch.Tensor) -> torch.Tensor:
     """The mixer as first written (token-major projections, two conv1d, dt_proj with its bias)."""
     xz = m.in_proj(u).transpose(1, 2)
@@ -226,3 +231,19 @@ def test_fused_conv_add_equals_conv_plus_other() -> None:
                            other.bfloat16().contiguous(memory_format=torch.channels_last))
     assert torch.equal(other, kept) and out.dtype == torch.bfloat16
     torch.testing.assert_close(out.float(), ref, rtol=0.02, atol=0.05)
+
+
+def test_fused_add_rms_norm_equals_plain_prenorm() -> None:
+    torch.manual_seed(0)
+    block = build_block("mlp")
+    block.norm.weight.data.uniform_(0.5, 1.5)
+    x, residual = torch.randn(2, 300, 256).bfloat16(), torch.randn(2, 300, 256)
+    with torch.no_grad():
+        assert use_fused_add_norm(x, residual)
+        out, new_residual = block._prenorm(x, residual)
+        ref_residual = x + residual
+        ref = block.norm(ref_residual, out_dtype=torch.bfloat16)
+    assert torch.equal(new_residual, ref_residual) and out.dtype == torch.bfloat16
+    diff = (out.float() - ref.float()).abs()
+    assert (diff <= ref.float().abs() * 2 ** -7).all() and (diff == 0).float().mean() > 0.99  # at most 1 bf16 ulp
+    assert not use_fused_add_norm(x.requires_grad_(False).float(), residual)

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import functools
+from typing import Callable
+
+import numpy as np
 import torch
 from torch import nn
 
@@ -24,6 +28,61 @@ class RMSNorm(nn.Module):
         xf = x.float()
         y = xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + self.eps) * self.weight.float()
         return y.to(out_dtype or x.dtype)
+
+
+@functools.lru_cache(maxsize=None)
+def _add_norm_kernel() -> Callable | None:
+    """numba kernel for :func:`fused_add_rms_norm`, or None (numba missing or broken: plain ops)."""
+    try:
+        import numba
+    except ImportError:
+        return None
+
+    @numba.njit(cache=True, boundscheck=False)
+    def add_rms_norm_bf16(x, residual, weight, eps, out_residual, out):  # pragma: no cover (compiled)
+        """Rows of C: r = bf16(x) + residual; out = bf16(r * rsqrt(mean(r^2) + eps) * weight), bf16 as
+        uint16 bits (numba has no bf16): widened by << 16, rounded to nearest even like torch."""
+        n, c = x.shape
+        bits = np.empty(c, np.uint32)
+        vals = bits.view(np.float32)
+        for i in range(n):
+            ss = np.float32(0.0)
+            for k in range(c):
+                bits[k] = np.uint32(x[i, k]) << np.uint32(16)
+                v = vals[k] + residual[i, k]
+                out_residual[i, k] = v
+                ss += v * v
+            rstd = np.float32(1.0) / np.sqrt(ss / np.float32(c) + eps)
+            for k in range(c):
+                vals[k] = out_residual[i, k] * rstd * weight[k]
+                u = bits[k]
+                out[i, k] = np.uint16((u + np.uint32(0x7FFF) + ((u >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
+
+    return add_rms_norm_bf16
+
+
+def use_fused_add_norm(x: torch.Tensor, residual: torch.Tensor) -> bool:
+    """The bf16 inference case: bf16 mixer output, fp32 residual stream, on the CPU, no autograd."""
+    return (not torch.is_grad_enabled() and x.device.type == "cpu" and x.dtype == torch.bfloat16
+            and residual.dtype == torch.float32 and x.is_contiguous() and residual.is_contiguous()
+            and x.shape == residual.shape and _add_norm_kernel() is not None)
+
+
+def fused_add_rms_norm(x: torch.Tensor, residual: torch.Tensor, weight: torch.Tensor,
+                       eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(RMSNorm(x + residual) in bf16, x + residual in fp32) in one pass over the rows (the residual add,
+    the fp32 norm and the bf16 rounding each cost a pass over the (B, L, 256) stream otherwise)."""
+    c = x.shape[-1]
+    out_residual = torch.empty(x.shape, dtype=torch.float32)
+    out = torch.empty(x.shape, dtype=torch.bfloat16)
+
+    def rows(t: torch.Tensor) -> np.ndarray:  # (N, C) numpy view; bf16 as its uint16 bits
+        return t.view(torch.int16).view(-1, c).numpy().view(np.uint16) if t.dtype == torch.bfloat16 else \
+            t.view(-1, c).numpy()
+
+    _add_norm_kernel()(rows(x), rows(residual), weight.detach().float().numpy(), np.float32(eps),
+                       rows(out_residual), rows(out))
+    return out, out_residual
 
 
 def row_to_column_major(tokens: torch.Tensor, hw: GridSize) -> torch.Tensor:
@@ -70,6 +129,8 @@ class Block(nn.Module):
         return y0, y1, r0, r1
 
     def _prenorm(self, x: torch.Tensor, residual: torch.Tensor | None):
+        if residual is not None and use_fused_add_norm(x, residual):
+            return fused_add_rms_norm(x, residual, self.norm.weight, self.norm.eps)
         residual = x if residual is None else x + residual
         if self.residual_in_fp32:
             residual = residual.float()
