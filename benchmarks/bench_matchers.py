@@ -6,10 +6,11 @@ load. Per configuration: ``--warmup`` untimed runs, then ``--runs`` timed runs (
 the number of matches and the worker's peak RSS (``ru_maxrss``: imports + model + the largest forward).
 
 All models get the same grayscale pair (640x480 TUM frames from ../shared, or scikit-image photos).
-LoFTR and ELoFTR have RANDOM weights (no peer weights can be downloaded here), and so does VMatcher
-unless ``--weights`` is given: random weights do not change the work of the networks, but they do
-change the number of matches, so every matcher's coarse threshold is lowered to keep every mutual
-nearest neighbour (the most fine-stage work). Example (the README table):
+LoFTR and ELoFTR have RANDOM weights (no peer weights can be downloaded here); VMatcher uses ``--weights``,
+else the weights shipped with the package (VMatcher-T), else seeded random weights (VMatcher-B). Random
+weights do not change the work of the networks, but they do change the number of matches, so every
+randomly initialised matcher's coarse threshold is lowered to keep every mutual nearest neighbour (the
+most fine-stage work). Example (the README table):
 
     MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=17179869184 \\
         python benchmarks/bench_matchers.py --size 640x480 --runs 5
@@ -78,20 +79,22 @@ def build(config: str, weights: str | None):
     precision = rest[-1]
     if family == "vmatcher":
         from vmatcher_hloc import load_model
+        from vmatcher_hloc.weights import resolve_weights
 
         size, mode = rest[0], rest[1]
         opt = mode == "opt"
-        thr = None if weights else (-1e4 if opt else 0.0)  # random weights: every mutual NN
+        name = f"vmatcher-{size}"
+        trained = resolve_weights(name, weights) is not None  # given, or shipped with the package
+        thr = None if trained else (-1e4 if opt else 0.0)  # random weights: every mutual NN
         overrides = {} if thr is None else {"thr": thr}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            matcher = load_model(f"vmatcher-{size}", weights=weights, device="cpu", precision=precision,
-                                 opt=opt, **overrides)
+            matcher = load_model(name, weights=weights, device="cpu", precision=precision, opt=opt, **overrides)
 
         def run(a, b):
             return len(matcher.match_tensors(a, b)["scores"])
 
-        return run, f"weights={weights or 'random'}, thr={'default' if thr is None else thr}"
+        return run, f"weights={matcher.weights}, thr={'default' if thr is None else thr}"
 
     autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
     fmt = torch.channels_last if precision == "bf16" else torch.contiguous_format
