@@ -7,8 +7,9 @@ the Mamba layers), coarse matching, fine preprocess and fine matching; "other" i
 
     python benchmarks/profile_stages.py --model vmatcher-t --precision bf16 --sizes 320x240 640x480 1184x888
 
-Random weights unless ``--weights`` is given; to get a realistic number of matches with random weights
-the coarse threshold defaults to "all mutual nearest neighbours" (``--thr`` overrides it).
+Weights: ``--weights``, else the ones shipped with the package (VMatcher-T), else random. The coarse
+threshold defaults to "all mutual nearest neighbours" (a realistic number of matches even with random
+weights, and the most fine-stage work); ``--thr`` sets it.
 """
 
 from __future__ import annotations
@@ -146,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     columns = list(STAGES) + ["other", "total"]
     mode = "Opt" if args.opt else "full"
     print(f"{args.model} {mode} {args.precision}, {torch.get_num_threads()} threads, ms per pair "
-          f"(selective_scan is part of mamba_v/mamba_v_s; weights: {args.weights or 'random'}; "
+          f"(selective_scan is part of mamba_v/mamba_v_s; weights: {matcher.weights}; thr {thr}; "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}; load average {os.getloadavg()[0]:.1f})")
     print("| size | matches | " + " | ".join(columns) + " |")
     print("|" + "---|" * (len(columns) + 2))
