@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from ..errors import ImageError
+from ..images import read_image
 
 logger = logging.getLogger(__name__)
 
@@ -50,10 +51,8 @@ def to_gray_uint8(image: np.ndarray, name: str = "image") -> np.ndarray:
 
 
 def read_gray(path: str | Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if image is None:
-        raise ImageError(f"cannot read image {path}")
-    return image
+    """uint8 grayscale image; ImageError naming the file when missing or unreadable."""
+    return read_image(path, grayscale=True)
 
 
 def list_images(root: str | Path, exclude: Sequence[str] = (".depth.", "_depth", "/depth/", "mask")) -> list[Path]:
