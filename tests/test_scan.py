@@ -40,6 +40,10 @@ CASES = {
     "long": dict(l=300, d=4, delta_range=(-3.0, 3.0), a_range=(1e-2, 1e2)),
     "l1": dict(l=1),
     "small_n": dict(n=3, d=5, l=10),
+    # d a multiple of 16: the numba path takes the channel-vectorised kernel (scan_lanes)
+    "lanes": dict(d=32, l=50),
+    "lanes_huge_decay": dict(d=16, delta_range=(-20.0, 20.0), a_range=(1.0, 1e3)),
+    "lanes_tiny_decay": dict(d=16, l=200, delta_range=(-20.0, 20.0), a_range=(1e-6, 1e-2)),
 }
 
 
@@ -257,6 +261,7 @@ def test_fallback_when_numba_kernel_fails(monkeypatch, caplog):
         raise RuntimeError("Failed in nopython mode pipeline (step: nopython frontend)\nmore lines")
 
     monkeypatch.setattr(_scan_numba, "scan_rows", broken)
+    monkeypatch.setattr(_scan_numba, "scan_lanes", broken)
     x = make_inputs()
     with caplog.at_level(logging.WARNING, logger=scan.__name__):
         ys = [scan.selective_scan(**x, impl="numba")]
@@ -308,6 +313,38 @@ def test_numba_thread_split_is_exact():
         outs.append(out)
     assert all(np.array_equal(outs[0], o) for o in outs[1:])
     assert rel_err(torch.from_numpy(outs[0]), REF(**x)) < 1e-5
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+def test_numba_lanes_kernel_thread_split_and_dispatch(monkeypatch):
+    """Time-major channel blocks: any thread split gives the same bits, equal to the reference; the
+    wrapper uses this kernel exactly when d is a multiple of LANES."""
+    import numpy as np
+
+    from vmatcher_hloc.model import _scan_numba
+
+    x = make_inputs(b=2, d=3 * _scan_numba.LANES, n=16, l=40)
+    dt = torch.nn.functional.softplus(x["delta"] + x["delta_bias"][:, None])
+    args = (x["u"].transpose(1, 2).contiguous().numpy(), dt.transpose(1, 2).contiguous().numpy(),
+            x["A"].numpy(), x["B"].transpose(1, 2).contiguous().numpy(),
+            x["C"].transpose(1, 2).contiguous().numpy(), x["D"].numpy())
+    outs = []
+    for threads in (1, 2, 4, 64):
+        out = np.full(args[0].shape, np.nan, np.float32)
+        _scan_numba.scan(*args, out, threads=threads, time_major=True)
+        outs.append(out)
+    assert all(np.array_equal(outs[0], o) for o in outs[1:])
+    assert rel_err(torch.from_numpy(outs[0]).transpose(1, 2), REF(**x)) < 1e-5
+
+    used = []
+    for name in ("scan_rows", "scan_lanes"):
+        fn = getattr(_scan_numba, name)
+        monkeypatch.setattr(_scan_numba, name, lambda *a, _fn=fn, _n=name: (used.append(_n), _fn(*a))[1])
+    scan.selective_scan(**x, impl="numba")
+    assert set(used) == {"scan_lanes"}
+    used.clear()
+    scan.selective_scan(**make_inputs(d=_scan_numba.LANES + 1), impl="numba")
+    assert set(used) == {"scan_rows"}
 
 
 def test_chunked_under_bf16_autocast_accumulates_in_fp32_and_backprops():

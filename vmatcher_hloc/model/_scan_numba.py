@@ -6,7 +6,6 @@ call) as "numba unavailable" and falls back to the PyTorch path.
 
 from __future__ import annotations
 
-import math
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -32,15 +31,23 @@ _HI = np.float32(88.0)  # above: clamped (only reached with A > 0, which VMatche
 MIN_DECAY_EXPONENT = np.float32(-40.0)  # as scan.MIN_DECAY_EXPONENT: avoids denormal products
 
 
-@njit(inline="always", fastmath=False, cache=True)
+# fastmath "contract" only lets LLVM fuse a * b + c into FMAs (no reassociation, so results stay
+# deterministic); it made the kernels ~1.3x faster and the exp reduction slightly more accurate.
+_FLAGS = {"contract"}
+LANES = 16  # channels per vector block in ``scan_lanes`` (two AVX2 / one AVX-512 register of float32)
+
+
+@njit(inline="always", fastmath=_FLAGS, cache=True)
 def expf(x):
-    """float32 exp (Cephes expf, ~1 ulp) written branch-free so that LLVM vectorises the state loop.
+    """float32 exp (Cephes expf, ~1 ulp) written branch-free so that LLVM vectorises the loop around it.
 
     numba has no vector exp without Intel SVML, and a scalar libm call per (b, d, t, s) costs ~2x the whole
     kernel. exp(x) = 2**k * p(r) with k = round(x / ln2), r = x - k ln2 (two-constant Cody-Waite reduction).
+    Every step stays in float32 (``np.floor``, not ``math.floor``, which returns an integer and drags the
+    polynomial into float64 at half the vector width).
     """
     xc = min(max(x, _LO), _HI)
-    k = math.floor(xc * np.float32(1.44269504088896341) + np.float32(0.5))
+    k = np.floor(xc * np.float32(1.44269504088896341) + np.float32(0.5))
     r = xc - k * np.float32(0.693359375)
     r = r - k * np.float32(-2.12194440e-4)
     p = np.float32(1.9875691500e-4)
@@ -54,7 +61,7 @@ def expf(x):
     return y if x >= _LO else _F0
 
 
-@njit(nogil=True, fastmath=False, cache=True, boundscheck=False)
+@njit(nogil=True, fastmath=_FLAGS, cache=True, boundscheck=False)
 def scan_rows(u, dt, A, Bt, Ct, D, out, r0, r1):
     """out[b, d, t] = sum_s Ct[b, t, s] h_t[s] + D[d] u[b, d, t], h_t = exp(dt A) h_{t-1} + dt Bt u
     (dt A clamped at MIN_DECAY_EXPONENT), for the rows b * d_total + d in [r0, r1).
@@ -89,6 +96,46 @@ def scan_rows(u, dt, A, Bt, Ct, D, out, r0, r1):
             out[b, d, t] = y + dd * x
 
 
+@njit(nogil=True, fastmath=_FLAGS, cache=True, boundscheck=False)
+def scan_lanes(u, dt, A, Bt, Ct, D, out, r0, r1):
+    """``scan_rows`` on time-major data, vectorised over channels instead of states: each work item is a
+    block of ``LANES`` channels of one batch element (item i -> b = i // (d / LANES)), for items [r0, r1).
+
+    u, dt, out: (b, l, d) float32 C-contiguous with d a multiple of LANES; A: (d, n); Bt, Ct: (b, l, n);
+    D: (d,). Per step the n states of LANES channels are LANES-wide vector FMAs with no horizontal sum
+    (the state-vectorised kernel spends most of a step reducing 16 products to one output), ~2.7x faster.
+    """
+    nl, nd = u.shape[1], u.shape[2]
+    ns = A.shape[1]
+    blocks = nd // LANES
+    h = np.empty((ns, LANES), np.float32)
+    a = np.empty((ns, LANES), np.float32)
+    y = np.empty(LANES, np.float32)
+    dtx = np.empty(LANES, np.float32)
+    for i in range(r0, r1):
+        b = i // blocks
+        d0 = (i - b * blocks) * LANES
+        for s in range(ns):
+            for k in range(LANES):
+                a[s, k] = A[d0 + k, s]
+                h[s, k] = _F0
+        for t in range(nl):
+            dtt = dt[b, t, d0:d0 + LANES]
+            x = u[b, t, d0:d0 + LANES]
+            for k in range(LANES):
+                y[k] = _F0
+                dtx[k] = dtt[k] * x[k]
+            for s in range(ns):
+                bs = Bt[b, t, s]
+                cs = Ct[b, t, s]
+                for k in range(LANES):
+                    hs = expf(max(dtt[k] * a[s, k], MIN_DECAY_EXPONENT)) * h[s, k] + dtx[k] * bs
+                    h[s, k] = hs
+                    y[k] += cs * hs
+            for k in range(LANES):
+                out[b, t, d0 + k] = y[k] + D[d0 + k] * x[k]
+
+
 # Rows are split over Python threads running the nogil kernel rather than numba's parallel=True: numba's
 # 'omp' threading layer (the one picked here, without TBB) made the PyTorch ops that follow a kernel call
 # 20-50x slower for seconds on this 2-core machine (its worker kept burning a core alongside every torch
@@ -96,21 +143,28 @@ def scan_rows(u, dt, A, Bt, Ct, D, out, r0, r1):
 _pool: list = [None, 0]
 
 
-def scan(u, dt, A, Bt, Ct, D, out, threads: int) -> None:
-    """Run the kernel over all rows, split into ``threads`` contiguous blocks (the caller runs one)."""
-    rows = u.shape[0] * u.shape[1]
-    threads = max(1, min(threads, rows))
+def scan(u, dt, A, Bt, Ct, D, out, threads: int, time_major: bool = False) -> None:
+    """Run a kernel over all work items, split into ``threads`` contiguous blocks (the caller runs one).
+
+    ``time_major=False``: u, dt, out are (b, d, l) and ``scan_rows`` runs per (b, d) row;
+    ``time_major=True``: they are (b, l, d) with d % LANES == 0 and ``scan_lanes`` runs per channel block.
+    """
+    if time_major:
+        kernel, items = scan_lanes, u.shape[0] * (u.shape[2] // LANES)
+    else:
+        kernel, items = scan_rows, u.shape[0] * u.shape[1]
+    threads = max(1, min(threads, items))
     if threads == 1:
-        scan_rows(u, dt, A, Bt, Ct, D, out, 0, rows)
+        kernel(u, dt, A, Bt, Ct, D, out, 0, items)
         return
     if _pool[1] < threads - 1:
         if _pool[0] is not None:
             _pool[0].shutdown(wait=False)
         _pool[0] = ThreadPoolExecutor(threads - 1, thread_name_prefix="vmatcher-scan")
         _pool[1] = threads - 1
-    bounds = [rows * k // threads for k in range(threads + 1)]
-    futures = [_pool[0].submit(scan_rows, u, dt, A, Bt, Ct, D, out, bounds[k], bounds[k + 1])
+    bounds = [items * k // threads for k in range(threads + 1)]
+    futures = [_pool[0].submit(kernel, u, dt, A, Bt, Ct, D, out, bounds[k], bounds[k + 1])
                for k in range(1, threads)]
-    scan_rows(u, dt, A, Bt, Ct, D, out, bounds[0], bounds[1])
+    kernel(u, dt, A, Bt, Ct, D, out, bounds[0], bounds[1])
     for f in futures:
         f.result()

@@ -49,21 +49,33 @@ def upsampled_windows(half: torch.Tensor, b_ids: torch.Tensor, cell_ids: torch.T
     A window of ``size`` <= stride + 2 pixels only sees the 6 x 6 half-resolution pixels around its cell:
     up2 of that patch (edge pixels replicated, which is what up2's clamping does at the map border) is
     exact on its inner 10 x 10 pixels, which hold the window; pixels in the zero padding are zeroed.
+    The M patches are gathered as one (6, 6, M * C) channels-last image, so that a single up2 call
+    upsamples them all with the same kernel (and rounding) as the full map, vectorised over M * C
+    (up2 over M separate 6 x 6 images spent most of its time in per-image overhead).
     """
-    _, _, height, width = half.shape
+    _, channels, height, width = half.shape
+    m = len(cell_ids)
+    if m == 0:
+        return half.new_zeros(0, size * size, channels)
     cells = torch.stack([torch.div(cell_ids, grid_w, rounding_mode="floor"), cell_ids % grid_w])  # (2, M)
     steps = torch.arange(6, device=half.device)
     limit = torch.tensor([height - 1, width - 1], device=half.device)[:, None, None]
-    patch = torch.minimum((cells[..., None] * (stride // 2) - 1 + steps).clamp(min=0), limit)  # (2, M, 6)
-    patches = half.permute(0, 2, 3, 1)[b_ids[:, None, None], patch[0][:, :, None], patch[1][:, None, :]]
-    up = F.interpolate(patches.permute(0, 3, 1, 2), scale_factor=2.0, mode="bilinear", align_corners=False)
+    patch = torch.minimum((cells[:, None, :] * (stride // 2) - 1 + steps[None, :, None]).clamp(min=0),
+                          limit)  # (2, 6, M): patch rows / columns per match
+    patches = half.permute(0, 2, 3, 1)[b_ids[None, None, :], patch[0][:, None, :], patch[1][None, :, :]]
+    image = patches.reshape(1, 6, 6, m * channels).permute(0, 3, 1, 2)  # (1, M*C, 6, 6), channels-last
+    up = _up2(image).permute(0, 2, 3, 1).reshape(12, 12, m, channels)
     start = 2 - pad  # the patch's up2 starts 2 pixels before the cell
-    windows = up[..., start:start + size, start:start + size].permute(0, 2, 3, 1)
+    windows = up[start:start + size, start:start + size].permute(2, 0, 1, 3)  # (M, size, size, C)
     if pad:
         pixels = cells[..., None] * stride - pad + torch.arange(size, device=half.device)  # (2, M, size)
         inside = (pixels >= 0) & (pixels <= 2 * limit + 1)
-        windows = windows * (inside[0][:, :, None] & inside[1][:, None, :])[..., None].to(windows.dtype)
-    return windows.reshape(len(cell_ids), size * size, -1)
+        mask = inside[0][:, :, None] & inside[1][:, None, :]
+        border = ~mask.flatten(1).all(1)  # only windows that reach into the zero padding need the mask
+        if bool(border.any()):
+            windows = windows.contiguous()
+            windows[border] = windows[border] * mask[border][..., None].to(windows.dtype)
+    return windows.reshape(m, size * size, channels)
 
 
 def conv_bn_leaky_conv(seq: nn.Sequential, x: torch.Tensor) -> torch.Tensor:

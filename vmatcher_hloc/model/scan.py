@@ -103,10 +103,11 @@ def _compute_dtype(u: Tensor) -> torch.dtype:
     return torch.float64 if u.dtype == torch.float64 else torch.float32
 
 
-def _delta(delta: Tensor, delta_bias: Optional[Tensor], delta_softplus: bool, dtype: torch.dtype) -> Tensor:
+def _delta(delta: Tensor, delta_bias: Optional[Tensor], delta_softplus: bool, dtype: torch.dtype,
+           channel_dim: int = -2) -> Tensor:
     dt = delta.to(dtype)
     if delta_bias is not None:
-        dt = dt + delta_bias.to(dtype)[:, None]
+        dt = dt + (delta_bias.to(dtype)[:, None] if channel_dim == -2 else delta_bias.to(dtype))
     return F.softplus(dt) if delta_softplus else dt  # threshold 20, as mamba's kernel
 
 
@@ -196,20 +197,28 @@ def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Optional[Te
     with torch.no_grad():
         b, d, l = u.shape
         f32 = torch.float32
-        dt = _delta(delta, delta_bias, delta_softplus, f32).contiguous()  # vectorised softplus in torch
-        uf = u.to(f32).contiguous()
+        # channel blocks of LANES need time-major (b, l, d) inputs; any other d takes the per-row kernel
+        time_major = d % mod.LANES == 0
+        if time_major:
+            dt = _delta(delta.transpose(1, 2), delta_bias, delta_softplus, f32, channel_dim=-1).contiguous()
+            uf = u.to(f32).transpose(1, 2).contiguous()
+        else:
+            dt = _delta(delta, delta_bias, delta_softplus, f32).contiguous()  # vectorised softplus in torch
+            uf = u.to(f32).contiguous()
         Bt = B.to(f32).transpose(1, 2).contiguous()  # (b, l, n): contiguous per time step
         Ct = C.to(f32).transpose(1, 2).contiguous()
         Af = A.to(f32).contiguous()
         Df = D.to(f32).contiguous() if D is not None else uf.new_zeros(d)
-        out = torch.empty((b, d, l), dtype=f32)
+        out = torch.empty(uf.shape, dtype=f32)
         try:
             mod.scan(uf.numpy(), dt.numpy(), Af.numpy(), Bt.numpy(), Ct.numpy(), Df.numpy(), out.numpy(),
-                     threads=torch.get_num_threads())
+                     threads=torch.get_num_threads(), time_major=time_major)
         except Exception as e:  # typing/compilation/threading-layer errors: fall back for good
             first_line = str(e).splitlines()[0] if str(e) else ""
             _disable_numba(f"the numba kernel failed ({type(e).__name__}: {first_line})")
             return None
+        if time_major:
+            out = out.transpose(1, 2)  # (b, d, l) view; the caller concatenates it (a copy) anyway
     return out.to(u.dtype)
 
 
