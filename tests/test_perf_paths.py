@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
 
 import pytest
@@ -82,6 +83,48 @@ def test_forward_without_conf_matrix_equals_reference_path() -> None:
             assert torch.equal(ref[key], new[key]), key
         for key in ("mconf", "mkpts0_f", "mkpts1_f"):
             torch.testing.assert_close(new[key], ref[key], rtol=1e-5, atol=1e-9)
+
+
+HAS_NUMBA = importlib.util.find_spec("numba") is not None
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+@pytest.mark.parametrize("size,pad", [(8, 0), (10, 1)])
+def test_bf16_window_kernel_is_bitwise_up2(size: int, pad: int) -> None:
+    """bf16 inference windows come from the numba kernel; they equal windows of the full up2 map bit for
+    bit, borders and padding included, for any thread split."""
+    from vmatcher_hloc.model import fine
+
+    g = torch.Generator().manual_seed(3)
+    half = torch.randn(2, 64, 24, 40, generator=g).bfloat16().contiguous(memory_format=torch.channels_last)
+    cells = torch.randint(0, 60, (150,), generator=g)
+    b = torch.randint(0, 2, (150,), generator=g)
+    ref = gather_windows(_up2(half), b, cells, 10, size, 8, pad)
+    with torch.inference_mode():
+        assert fine._windows_kernel(half, b, torch.stack([cells // 10, cells % 10]), size, 8, pad) is not None
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            assert torch.equal(upsampled_windows(half, b, cells, 10, size, 8, pad), ref)
+    torch.set_num_threads(2)
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+def test_bf16_window_kernel_failure_falls_back(monkeypatch, caplog) -> None:
+    from vmatcher_hloc.model import _fine_numba, fine
+
+    monkeypatch.setitem(fine._numba_state, "failed", False)
+    monkeypatch.setitem(fine._numba_state, "module", None)
+
+    def broken(*args):
+        raise RuntimeError("Failed in nopython mode pipeline\nmore")
+
+    monkeypatch.setattr(_fine_numba, "windows_bf16", broken)
+    half = torch.randn(1, 64, 12, 16).bfloat16().contiguous(memory_format=torch.channels_last)
+    cells, b = torch.arange(12), torch.zeros(12, dtype=torch.long)
+    with torch.inference_mode(), caplog.at_level("WARNING"):
+        got = [upsampled_windows(half, b, cells, 4, 10, 8, 1) for _ in range(2)]
+    assert all(torch.equal(g, gather_windows(_up2(half), b, cells, 4, 10, 8, 1)) for g in got)
+    assert caplog.text.count("the kernel failed") == 1 and fine._numba_state["failed"]
 
 
 @pytest.mark.parametrize("size,pad", [(8, 0), (10, 1)])

@@ -6,23 +6,10 @@ call) as "numba unavailable" and falls back to the PyTorch path.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
-from llvmlite import ir
-from numba import njit, types
-from numba.extending import intrinsic
+from numba import njit
 
-
-@intrinsic
-def _i32_as_f32(typingctx, x):  # noqa: ARG001 (numba intrinsic signature)
-    """Reinterpret the bits of an int32 as a float32 (to build 2**k without a libcall)."""
-    sig = types.float32(types.int32)
-
-    def codegen(context, builder, signature, args):
-        return builder.bitcast(args[0], ir.FloatType())
-
-    return sig, codegen
+from ._numba_util import i32_as_f32, run_split
 
 
 _F0 = np.float32(0.0)
@@ -57,7 +44,7 @@ def expf(x):
     p = p * r + np.float32(1.6666665459e-1)
     p = p * r + np.float32(5.0000001201e-1)
     p = p * (r * r) + r + np.float32(1.0)
-    y = p * _i32_as_f32((np.int32(k) + np.int32(127)) << np.int32(23))
+    y = p * i32_as_f32((np.int32(k) + np.int32(127)) << np.int32(23))
     return y if x >= _LO else _F0
 
 
@@ -136,35 +123,13 @@ def scan_lanes(u, dt, A, Bt, Ct, D, out, r0, r1):
                 out[b, t, d0 + k] = y[k] + D[d0 + k] * x[k]
 
 
-# Rows are split over Python threads running the nogil kernel rather than numba's parallel=True: numba's
-# 'omp' threading layer (the one picked here, without TBB) made the PyTorch ops that follow a kernel call
-# 20-50x slower for seconds on this 2-core machine (its worker kept burning a core alongside every torch
-# op), and its 'workqueue' layer aborts the process on concurrent calls from several threads.
-_pool: list = [None, 0]
-
-
 def scan(u, dt, A, Bt, Ct, D, out, threads: int, time_major: bool = False) -> None:
-    """Run a kernel over all work items, split into ``threads`` contiguous blocks (the caller runs one).
+    """Run a kernel over all work items, split over ``threads`` threads.
 
     ``time_major=False``: u, dt, out are (b, d, l) and ``scan_rows`` runs per (b, d) row;
     ``time_major=True``: they are (b, l, d) with d % LANES == 0 and ``scan_lanes`` runs per channel block.
     """
     if time_major:
-        kernel, items = scan_lanes, u.shape[0] * (u.shape[2] // LANES)
+        run_split(scan_lanes, u.shape[0] * (u.shape[2] // LANES), threads, u, dt, A, Bt, Ct, D, out)
     else:
-        kernel, items = scan_rows, u.shape[0] * u.shape[1]
-    threads = max(1, min(threads, items))
-    if threads == 1:
-        kernel(u, dt, A, Bt, Ct, D, out, 0, items)
-        return
-    if _pool[1] < threads - 1:
-        if _pool[0] is not None:
-            _pool[0].shutdown(wait=False)
-        _pool[0] = ThreadPoolExecutor(threads - 1, thread_name_prefix="vmatcher-scan")
-        _pool[1] = threads - 1
-    bounds = [items * k // threads for k in range(threads + 1)]
-    futures = [_pool[0].submit(kernel, u, dt, A, Bt, Ct, D, out, bounds[k], bounds[k + 1])
-               for k in range(1, threads)]
-    kernel(u, dt, A, Bt, Ct, D, out, bounds[0], bounds[1])
-    for f in futures:
-        f.result()
+        run_split(scan_rows, u.shape[0] * u.shape[1], threads, u, dt, A, Bt, Ct, D, out)

@@ -32,33 +32,35 @@ class RMSNorm(nn.Module):
 
 @functools.lru_cache(maxsize=None)
 def _add_norm_kernel() -> Callable | None:
-    """numba kernel for :func:`fused_add_rms_norm`, or None (numba missing or broken: plain ops)."""
+    """numba kernel for :func:`fused_add_rms_norm` (rows split over threads), or None (numba missing or
+    broken: plain ops)."""
     try:
         import numba
+
+        from ._numba_util import bf16_to_f32, f32_to_bf16, run_split
     except ImportError:
         return None
 
-    @numba.njit(cache=True, boundscheck=False)
-    def add_rms_norm_bf16(x, residual, weight, eps, out_residual, out):  # pragma: no cover (compiled)
-        """Rows of C: r = bf16(x) + residual; out = bf16(r * rsqrt(mean(r^2) + eps) * weight), bf16 as
-        uint16 bits (numba has no bf16): widened by << 16, rounded to nearest even like torch."""
-        n, c = x.shape
-        bits = np.empty(c, np.uint32)
-        vals = bits.view(np.float32)
-        for i in range(n):
+    @numba.njit(nogil=True, cache=True, boundscheck=False)
+    def add_rms_norm_bf16(x, residual, weight, eps, out_residual, out, r0, r1):  # pragma: no cover (compiled)
+        """Rows [r0, r1) of C: r = bf16(x) + residual; out = bf16(r * rsqrt(mean(r^2) + eps) * weight), bf16
+        as uint16 bits (numba has no bf16), rounded to nearest even like torch."""
+        c = x.shape[1]
+        for i in range(r0, r1):
             ss = np.float32(0.0)
             for k in range(c):
-                bits[k] = np.uint32(x[i, k]) << np.uint32(16)
-                v = vals[k] + residual[i, k]
+                v = bf16_to_f32(x[i, k]) + residual[i, k]
                 out_residual[i, k] = v
                 ss += v * v
             rstd = np.float32(1.0) / np.sqrt(ss / np.float32(c) + eps)
             for k in range(c):
-                vals[k] = out_residual[i, k] * rstd * weight[k]
-                u = bits[k]
-                out[i, k] = np.uint16((u + np.uint32(0x7FFF) + ((u >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
+                out[i, k] = f32_to_bf16(out_residual[i, k] * rstd * weight[k])
 
-    return add_rms_norm_bf16
+    def run(x, residual, weight, eps, out_residual, out):
+        run_split(add_rms_norm_bf16, x.shape[0], torch.get_num_threads(), x, residual, weight, eps,
+                  out_residual, out)
+
+    return run
 
 
 def use_fused_add_norm(x: torch.Tensor, residual: torch.Tensor) -> bool:

@@ -3,6 +3,9 @@ two-stage refinement (pixel-level dual softmax, then a 3x3 soft-argmax on image 
 
 from __future__ import annotations
 
+import logging
+
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -10,6 +13,8 @@ from torch import nn
 from ..config import FineMatchingConfig
 from .backbone import fuse_conv_bn
 from .common import GridSize, conv_act, conv_add, map_pair, tokens_to_map
+
+logger = logging.getLogger(__name__)
 
 
 def conv1x1(cin: int, cout: int) -> nn.Conv2d:
@@ -42,6 +47,64 @@ def gather_windows(feature_map: torch.Tensor, b_ids: torch.Tensor, cell_ids: tor
     return windows.reshape(len(cell_ids), size * size, -1)
 
 
+_numba_state: dict = {"module": None, "failed": False}
+
+
+def _fine_numba():
+    """The bf16 window kernel's module, or None (numba missing or the kernel failed before; warned once)."""
+    if _numba_state["failed"]:
+        return None
+    if _numba_state["module"] is None:
+        try:
+            from . import _fine_numba as module
+        except Exception as e:  # ImportError; a broken numba/llvmlite install can raise others
+            _disable_numba(f"numba is not importable ({type(e).__name__}: {e})")
+            return None
+        _numba_state["module"] = module
+    return _numba_state["module"]
+
+
+def _disable_numba(reason: str) -> None:
+    _numba_state["failed"], _numba_state["module"] = True, None
+    logger.warning("fine windows: %s; using the PyTorch path instead", reason)
+
+
+def _source_pixels(first: torch.Tensor, size: int, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bilinear up2 (align_corners=False) source indices and weights, (M, size, 2) each, for the
+    full-resolution pixels first + 0..size-1 of a map whose half-resolution length is ``length``; pixels
+    outside the map (the zero padding) get weight 0. Same source rule as torch: src = max(p / 2 - 1/4, 0)."""
+    pixels = first[:, None] + torch.arange(size, device=first.device)
+    src = ((pixels + 0.5) * 0.5 - 0.5).clamp(min=0)
+    i0 = src.floor()
+    frac = src - i0
+    i0 = i0.long().clamp(max=length - 1)
+    ids = torch.stack([i0, (i0 + 1).clamp(max=length - 1)], -1)
+    inside = ((pixels >= 0) & (pixels <= 2 * length - 1)).float()
+    weights = torch.stack([(1 - frac) * inside, frac * inside], -1)
+    return ids, weights
+
+
+def _windows_kernel(half: torch.Tensor, b_ids: torch.Tensor, cells: torch.Tensor, size: int, stride: int,
+                    pad: int) -> torch.Tensor | None:
+    """:func:`upsampled_windows` by the numba kernel (bf16 CPU inference), or None where it does not apply."""
+    if (half.dtype != torch.bfloat16 or half.device.type != "cpu" or torch.is_grad_enabled()
+            or (module := _fine_numba()) is None):
+        return None
+    _, channels, height, width = half.shape
+    rows, row_w = _source_pixels(cells[0] * stride - pad, size, height)
+    cols, col_w = _source_pixels(cells[1] * stride - pad, size, width)
+    nhwc = half.permute(0, 2, 3, 1).contiguous()  # a view for a channels-last map
+    out = torch.empty(len(b_ids), size, size, channels, dtype=torch.bfloat16)
+    bits = lambda t: t.view(torch.int16).numpy().view(np.uint16)  # noqa: E731 (numba has no bf16)
+    try:
+        module.windows_bf16(bits(nhwc), b_ids.numpy(), rows.numpy(), row_w.numpy(), cols.numpy(),
+                            col_w.numpy(), bits(out), torch.get_num_threads())
+    except Exception as e:  # typing/compilation errors: fall back for good
+        _disable_numba(f"the kernel failed ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})")
+        return None
+    return out.reshape(len(b_ids), size * size, channels)
+
+
 def upsampled_windows(half: torch.Tensor, b_ids: torch.Tensor, cell_ids: torch.Tensor, grid_w: int,
                       size: int, stride: int, pad: int) -> torch.Tensor:
     """``gather_windows(up2(half), ...)`` without the full-resolution map (``half``: (B, C, H/2, W/2)).
@@ -58,6 +121,8 @@ def upsampled_windows(half: torch.Tensor, b_ids: torch.Tensor, cell_ids: torch.T
     if m == 0:
         return half.new_zeros(0, size * size, channels)
     cells = torch.stack([torch.div(cell_ids, grid_w, rounding_mode="floor"), cell_ids % grid_w])  # (2, M)
+    if (windows := _windows_kernel(half, b_ids, cells, size, stride, pad)) is not None:
+        return windows
     steps = torch.arange(6, device=half.device)
     limit = torch.tensor([height - 1, width - 1], device=half.device)[:, None, None]
     patch = torch.minimum((cells[:, None, :] * (stride // 2) - 1 + steps[None, :, None]).clamp(min=0),
