@@ -112,8 +112,8 @@ def test_bf16_window_kernel_is_bitwise_up2(size: int, pad: int) -> None:
 def test_bf16_window_kernel_failure_falls_back(monkeypatch, caplog) -> None:
     from vmatcher_hloc.model import _fine_numba, fine
 
-    monkeypatch.setitem(fine._numba_state, "failed", False)
-    monkeypatch.setitem(fine._numba_state, "module", None)
+    monkeypatch.setattr(fine._NUMBA, "failed", False)
+    monkeypatch.setattr(fine._NUMBA, "module", None)
 
     def broken(*args):
         raise RuntimeError("Failed in nopython mode pipeline\nmore")
@@ -124,7 +124,7 @@ def test_bf16_window_kernel_failure_falls_back(monkeypatch, caplog) -> None:
     with torch.inference_mode(), caplog.at_level("WARNING"):
         got = [upsampled_windows(half, b, cells, 4, 10, 8, 1) for _ in range(2)]
     assert all(torch.equal(g, gather_windows(_up2(half), b, cells, 4, 10, 8, 1)) for g in got)
-    assert caplog.text.count("the kernel failed") == 1 and fine._numba_state["failed"]
+    assert caplog.text.count("the numba kernel failed") == 1 and fine._NUMBA.failed
 
 
 @pytest.mark.parametrize("size,pad", [(8, 0), (10, 1)])

@@ -229,9 +229,8 @@ def test_cuda_impl_falls_back_when_mamba_missing(monkeypatch, caplog):
 
 
 def _reset_numba_state(monkeypatch):
-    monkeypatch.setitem(scan._state, "numba", None)
-    monkeypatch.setitem(scan._state, "numba_failed", False)
-    monkeypatch.setitem(scan._state, "warned", set())
+    monkeypatch.setattr(scan._NUMBA, "module", None)
+    monkeypatch.setattr(scan._NUMBA, "failed", False)
 
 
 def test_fallback_when_numba_import_fails(monkeypatch, caplog):

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import importlib
+import logging
+from types import ModuleType
 from typing import Any, Callable
 
 import torch
@@ -118,3 +121,40 @@ def conv_add(conv: nn.Conv2d, x: Tensor, other: Tensor) -> Tensor:
             x.to(dtype), other.to(dtype), conv.weight.to(dtype), bias, conv.padding, conv.stride, conv.dilation,
             conv.groups, "add", None, None, [], None)
     return conv(x) + other
+
+
+class OptionalKernels:
+    """A compiled-kernel module (numba) imported on first use. When it cannot be imported, or one of its
+    kernels fails, it is disabled for good with one warning and callers take their PyTorch path."""
+
+    def __init__(self, module: str, purpose: str, fallback: str, logger: logging.Logger):
+        self.name, self.purpose, self.fallback, self.logger = module, purpose, fallback, logger
+        self.module: ModuleType | None = None
+        self.failed = False
+
+    def get(self) -> ModuleType | None:
+        if self.failed:
+            return None
+        if self.module is None:
+            try:
+                self.module = importlib.import_module(self.name)
+            except Exception as e:  # ImportError; a broken numba/llvmlite install can raise others
+                self.disable(f"numba is not importable ({type(e).__name__}: {e})")
+        return self.module
+
+    def run(self, kernel: str, *args: Any, **kwargs: Any) -> bool:
+        """``module.kernel(*args)``; False (and disabled) when the module is unavailable or the call fails."""
+        module = self.get()
+        if module is None:
+            return False
+        try:
+            getattr(module, kernel)(*args, **kwargs)
+        except Exception as e:  # typing / compilation / threading-layer errors
+            self.disable(f"the numba kernel failed ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})")
+            return False
+        return True
+
+    def disable(self, reason: str) -> None:
+        if not self.failed:
+            self.logger.warning("%s: %s; using %s instead", self.purpose, reason, self.fallback)
+        self.failed, self.module = True, None

@@ -12,7 +12,7 @@ from torch import nn
 
 from ..config import FineMatchingConfig
 from .backbone import fuse_conv_bn
-from .common import GridSize, conv_act, conv_add, map_pair, tokens_to_map
+from .common import GridSize, OptionalKernels, conv_act, conv_add, map_pair, tokens_to_map
 
 logger = logging.getLogger(__name__)
 
@@ -47,26 +47,7 @@ def gather_windows(feature_map: torch.Tensor, b_ids: torch.Tensor, cell_ids: tor
     return windows.reshape(len(cell_ids), size * size, -1)
 
 
-_numba_state: dict = {"module": None, "failed": False}
-
-
-def _fine_numba():
-    """The bf16 window kernel's module, or None (numba missing or the kernel failed before; warned once)."""
-    if _numba_state["failed"]:
-        return None
-    if _numba_state["module"] is None:
-        try:
-            from . import _fine_numba as module
-        except Exception as e:  # ImportError; a broken numba/llvmlite install can raise others
-            _disable_numba(f"numba is not importable ({type(e).__name__}: {e})")
-            return None
-        _numba_state["module"] = module
-    return _numba_state["module"]
-
-
-def _disable_numba(reason: str) -> None:
-    _numba_state["failed"], _numba_state["module"] = True, None
-    logger.warning("fine windows: %s; using the PyTorch path instead", reason)
+_NUMBA = OptionalKernels(f"{__package__}._fine_numba", "fine windows", "the PyTorch path", logger)
 
 
 def _source_pixels(first: torch.Tensor, size: int, length: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -87,8 +68,7 @@ def _source_pixels(first: torch.Tensor, size: int, length: int) -> tuple[torch.T
 def _windows_kernel(half: torch.Tensor, b_ids: torch.Tensor, cells: torch.Tensor, size: int, stride: int,
                     pad: int) -> torch.Tensor | None:
     """:func:`upsampled_windows` by the numba kernel (bf16 CPU inference), or None where it does not apply."""
-    if (half.dtype != torch.bfloat16 or half.device.type != "cpu" or torch.is_grad_enabled()
-            or (module := _fine_numba()) is None):
+    if half.dtype != torch.bfloat16 or half.device.type != "cpu" or torch.is_grad_enabled() or not _NUMBA.get():
         return None
     _, channels, height, width = half.shape
     rows, row_w = _source_pixels(cells[0] * stride - pad, size, height)
@@ -96,11 +76,8 @@ def _windows_kernel(half: torch.Tensor, b_ids: torch.Tensor, cells: torch.Tensor
     nhwc = half.permute(0, 2, 3, 1).contiguous()  # a view for a channels-last map
     out = torch.empty(len(b_ids), size, size, channels, dtype=torch.bfloat16)
     bits = lambda t: t.view(torch.int16).numpy().view(np.uint16)  # noqa: E731 (numba has no bf16)
-    try:
-        module.windows_bf16(bits(nhwc), b_ids.numpy(), rows.numpy(), row_w.numpy(), cols.numpy(),
-                            col_w.numpy(), bits(out), torch.get_num_threads())
-    except Exception as e:  # typing/compilation errors: fall back for good
-        _disable_numba(f"the kernel failed ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})")
+    if not _NUMBA.run("windows_bf16", bits(nhwc), b_ids.numpy(), rows.numpy(), row_w.numpy(), cols.numpy(),
+                      col_w.numpy(), bits(out), torch.get_num_threads()):
         return None
     return out.reshape(len(b_ids), size * size, channels)
 

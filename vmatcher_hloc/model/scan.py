@@ -28,38 +28,22 @@ import torch
 import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
+from .common import OptionalKernels
+
 Tensor = torch.Tensor
 IMPLS = ("auto", "cuda", "numba", "chunked", "ref")
 
 logger = logging.getLogger(__name__)
 
-_state: dict = {"numba": None, "numba_failed": False, "mamba": None, "mamba_failed": False, "warned": set()}
+_state: dict = {"mamba": None, "mamba_failed": False, "warned": set()}
+_NUMBA = OptionalKernels(f"{__package__}._scan_numba", "selective scan", "the slower PyTorch 'chunked' scan",
+                         logger)
 
 
 def _warn_once(key: str, msg: str) -> None:
     if key not in _state["warned"]:
         _state["warned"].add(key)
         logger.warning(msg)
-
-
-def _numba_module():
-    """The numba kernel module, or None when numba is missing or failed before (warned once)."""
-    if _state["numba_failed"]:
-        return None
-    if _state["numba"] is None:
-        try:
-            from . import _scan_numba
-        except Exception as e:  # ImportError; a broken numba/llvmlite install can raise others
-            _disable_numba(f"numba is not importable ({type(e).__name__}: {e})")
-            return None
-        _state["numba"] = _scan_numba
-    return _state["numba"]
-
-
-def _disable_numba(reason: str) -> None:
-    _state["numba_failed"] = True
-    _state["numba"] = None
-    _warn_once("numba", f"selective scan: {reason}; using the slower PyTorch 'chunked' scan instead")
 
 
 def _mamba_fn() -> Optional[Callable]:
@@ -131,7 +115,7 @@ def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D:
         elif grad or cuda:
             impl = "chunked"
         else:
-            impl = "numba" if _numba_module() is not None else "chunked"
+            impl = "numba" if _NUMBA.get() is not None else "chunked"
     if impl == "cuda":
         if not cuda:
             raise ValueError("selective_scan: impl='cuda' needs CUDA tensors")
@@ -191,7 +175,7 @@ def _scan_cuda(fn: Callable, u, delta, A, B, C, D, delta_bias, delta_softplus) -
 
 def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Optional[Tensor]:
     """numba kernel; None when numba is unavailable or fails (warned once, then never retried)."""
-    mod = _numba_module()
+    mod = _NUMBA.get()
     if mod is None:
         return None
     with torch.no_grad():
@@ -210,12 +194,8 @@ def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Optional[Te
         Af = A.to(f32).contiguous()
         Df = D.to(f32).contiguous() if D is not None else uf.new_zeros(d)
         out = torch.empty(uf.shape, dtype=f32)
-        try:
-            mod.scan(uf.numpy(), dt.numpy(), Af.numpy(), Bt.numpy(), Ct.numpy(), Df.numpy(), out.numpy(),
-                     threads=torch.get_num_threads(), time_major=time_major)
-        except Exception as e:  # typing/compilation/threading-layer errors: fall back for good
-            first_line = str(e).splitlines()[0] if str(e) else ""
-            _disable_numba(f"the numba kernel failed ({type(e).__name__}: {first_line})")
+        if not _NUMBA.run("scan", uf.numpy(), dt.numpy(), Af.numpy(), Bt.numpy(), Ct.numpy(), Df.numpy(),
+                          out.numpy(), threads=torch.get_num_threads(), time_major=time_major):
             return None
         if time_major:
             out = out.transpose(1, 2)  # (b, d, l) view; the caller concatenates it (a copy) anyway
