@@ -127,6 +127,37 @@ def test_bf16_window_kernel_failure_falls_back(monkeypatch, caplog) -> None:
     assert caplog.text.count("the numba kernel failed") == 1 and fine._NUMBA.failed
 
 
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+def test_stage1_kernel_matches_torch_dual_softmax_up_to_near_ties() -> None:
+    """bf16 inference takes stage 1 from the numba kernel: the same argmax as torch's dual softmax, except
+    where two entries of conf_matrix_f tie to within float32 rounding (there: equal conf values)."""
+    from vmatcher_hloc.model import fine
+
+    matching = FineMatching(get_config("vmatcher-t").fine)
+    g = torch.Generator().manual_seed(5)
+    win0, win1 = torch.randn(700, 64, 64, generator=g) * 3, torch.randn(700, 100, 64, generator=g) * 3
+    win1[:, 11:19] += 2 * win0[:, :8]  # some windows with a clear match
+    win1[:, 30] = win1[:, 31]  # exact ties: equal pixels of image 1
+    with torch.inference_mode():
+        ref = matching._stage1_argmax(win0, win1, kernel=False)
+        new = matching._stage1_argmax(win0, win1, kernel=True)
+        assert fine._NUMBA.get() is not None
+        conf = matching._conf_f(win0, win1).flatten(1)
+    differ = (ref != new).nonzero()[:, 0]
+    assert len(differ) < 0.02 * len(ref)
+    torch.testing.assert_close(conf[differ].gather(1, new[differ, None]), conf[differ].gather(1, ref[differ, None]),
+                               rtol=2e-6, atol=0)
+    with torch.inference_mode(), torch.autocast(**BF16):  # the inference path dispatches to the kernel
+        calls = []
+        original = fine._NUMBA.run
+        fine._NUMBA.run = lambda name, *a, **k: (calls.append(name), original(name, *a, **k))[1]
+        try:
+            idx, _ = matching._stage1_blocks(win0.bfloat16(), win1.bfloat16())
+        finally:
+            fine._NUMBA.run = original
+    assert calls.count("dual_softmax_argmax") == math.ceil(len(win0) / matching.block) and idx.shape == (700,)
+
+
 @pytest.mark.parametrize("size,pad", [(8, 0), (10, 1)])
 def test_upsampled_windows_equal_windows_of_full_map(size: int, pad: int) -> None:
     half = torch.randn(2, 8, 12, 16, requires_grad=True)  # coarse grid 3 x 4: every cell touches a border

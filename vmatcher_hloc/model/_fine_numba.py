@@ -7,6 +7,7 @@ import numpy as np
 from numba import njit
 
 from ._numba_util import bf16_to_f32, f32_to_bf16, run_split
+from ._scan_numba import expf
 
 
 @njit(nogil=True, cache=True, boundscheck=False)
@@ -35,3 +36,61 @@ def bilinear_windows_bf16(x, b_ids, row_ids, row_w, col_ids, col_w, out, m0, m1)
 def windows_bf16(x: np.ndarray, b_ids: np.ndarray, row_ids: np.ndarray, row_w: np.ndarray,
                  col_ids: np.ndarray, col_w: np.ndarray, out: np.ndarray, threads: int) -> None:
     run_split(bilinear_windows_bf16, len(b_ids), threads, x, b_ids, row_ids, row_w, col_ids, col_w, out)
+
+
+@njit(nogil=True, cache=True, boundscheck=False)
+def dual_softmax_argmax_rows(sim, scale, window, out, m0, m1):
+    """Stage 1 for matches [m0, m1): with S = scale * sim[m], out[m] = argmax over (i, c) of
+    softmax_i(S)[i, j(c)] * softmax_j(S)[i, j(c)], flattened as i * window^2 + c, where c runs over the
+    central window x window crop of image 1's (window + 2)^2 padded pixels and j(c) is its padded index.
+    First maximum wins, as torch.argmax. float32 throughout, with the kernel's exp (~1 ulp): near-ties
+    (relative gaps below ~1e-6) can resolve differently from torch's softmax."""
+    rows, cols = sim.shape[1], sim.shape[2]
+    side = window + 2
+    s = np.empty((rows, cols), np.float32)
+    col_max = np.empty(cols, np.float32)
+    col_inv = np.empty(cols, np.float32)
+    e_col = np.empty((rows, cols), np.float32)
+    e_row = np.empty((rows, cols), np.float32)
+    row_inv = np.empty(rows, np.float32)
+    conf = np.empty(window, np.float32)
+    for m in range(m0, m1):
+        for i in range(rows):
+            for j in range(cols):
+                s[i, j] = sim[m, i, j] * scale  # scale is 1 / C, a power of two: exact
+        col_max[:] = s[0]
+        for i in range(1, rows):
+            for j in range(cols):
+                col_max[j] = max(col_max[j], s[i, j])
+        col_inv[:] = np.float32(0.0)
+        for i in range(rows):  # separate loops so that each vectorises (a float sum in one would not)
+            top = s[i, 0]
+            for j in range(1, cols):
+                top = max(top, s[i, j])
+            for j in range(cols):
+                e_col[i, j] = expf(s[i, j] - col_max[j])
+                e_row[i, j] = expf(s[i, j] - top)
+            for j in range(cols):
+                col_inv[j] += e_col[i, j]
+            total = np.float32(0.0)
+            for j in range(cols):
+                total += e_row[i, j]
+            row_inv[i] = np.float32(1.0) / total
+        for j in range(cols):
+            col_inv[j] = np.float32(1.0) / col_inv[j]
+        best = np.float32(-1.0)
+        best_idx = 0
+        for i in range(rows):
+            for r in range(window):
+                base = (r + 1) * side + 1
+                for c in range(window):
+                    conf[c] = (e_col[i, base + c] * col_inv[base + c]) * (e_row[i, base + c] * row_inv[i])
+                for c in range(window):
+                    if conf[c] > best:
+                        best = conf[c]
+                        best_idx = (i * window + r) * window + c
+        out[m] = best_idx
+
+
+def dual_softmax_argmax(sim: np.ndarray, scale: float, window: int, out: np.ndarray, threads: int) -> None:
+    run_split(dual_softmax_argmax_rows, sim.shape[0], threads, sim, np.float32(scale), window, out)

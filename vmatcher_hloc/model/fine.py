@@ -213,13 +213,27 @@ class FineMatching(nn.Module):
         run in fp32 even under bf16 autocast: bf16-rounded pixel similarities flip many stage-1 argmaxes,
         and these products are a small part of the forward."""
         d = self.cfg.local_regress_slicedim
+        kernel = (win0.device.type == "cpu" and torch.is_autocast_enabled("cpu")
+                  and _NUMBA.get() is not None)  # bf16 inference: the numba stage 1
         with torch.autocast(win0.device.type, enabled=False):
-            idx = torch.cat([self._conf_f(win0[k:k + self.block].float(), win1[k:k + self.block].float())
-                             .flatten(1).argmax(1) for k in range(0, len(win0), self.block)])
+            idx = torch.cat([self._stage1_argmax(win0[k:k + self.block].float(), win1[k:k + self.block].float(),
+                                                 kernel) for k in range(0, len(win0), self.block)])
             idx_l = torch.div(idx, win0.shape[1], rounding_mode="floor")
             rows = win0[torch.arange(len(win0), device=win0.device), idx_l, -d:].float()
             sim_ff = torch.bmm(rows[:, None], (win1[..., -d:].float() / d ** 0.5).transpose(1, 2))
         return idx, sim_ff
+
+    def _stage1_argmax(self, f0: torch.Tensor, f1: torch.Tensor, kernel: bool) -> torch.Tensor:
+        """argmax of the flattened ``conf_matrix_f`` of one block; with ``kernel`` the dual softmax and
+        the argmax run in one numba pass over the similarities (no (m, 64, 100) softmax temporaries)."""
+        if kernel:
+            c, d = f0.shape[-1], self.cfg.local_regress_slicedim
+            sim = torch.bmm(f0[..., :-d], f1[..., :-d].transpose(1, 2))  # the 1/sqrt(C)^2 goes to the kernel
+            idx = torch.empty(len(f0), dtype=torch.long)
+            if _NUMBA.run("dual_softmax_argmax", sim.numpy(), 1.0 / c, self.cfg.fine_window_size, idx.numpy(),
+                          torch.get_num_threads()):
+                return idx
+        return self._conf_f(f0, f1).flatten(1).argmax(1)
 
     def local_expectation(self, sim_ff: torch.Tensor, idx_l: torch.Tensor, idx_r: torch.Tensor) -> torch.Tensor:
         """Stage 2: soft-argmax over the 3x3 neighbourhood -> normalised (x, y) offsets in [-1, 1], (M, 2).
