@@ -15,7 +15,7 @@ from vmatcher_hloc.model import VMatcher
 from vmatcher_hloc.model.backbone import VGGBackbone
 from vmatcher_hloc.model.blocks import Block, use_fused_add_norm
 from vmatcher_hloc.model.coarse import CoarseMatching
-from vmatcher_hloc.model.common import channels_first, conv_act, conv_add, join_halves, map_pair
+from vmatcher_hloc.model.common import conv_act, conv_add, join_halves, map_pair
 from vmatcher_hloc.model.fine import FineMatching, FinePreprocess, _up2, gather_windows, upsampled_windows
 from vmatcher_hloc.model.mamba import MambaVisionMixer, selective_scan
 
@@ -259,9 +259,6 @@ def test_join_halves_is_a_view_only_for_consecutive_halves() -> None:
         assert torch.equal(gap, torch.cat([x[:1], x[2:3]])) and gap.data_ptr() != x.data_ptr()
     a, b = map_pair(lambda t: t * 2, torch.ones(1, 3, requires_grad=True), torch.zeros(1, 3))
     assert a.requires_grad and torch.equal(a, torch.full((1, 3), 2.0)) and torch.equal(b, torch.zeros(1, 3))
-    tokens = torch.randn(2, 50, 8)
-    with torch.no_grad():
-        assert torch.equal(channels_first(tokens), tokens.transpose(1, 2).contiguous())
 
 
 def test_backbone_fused_equals_unfused() -> None:

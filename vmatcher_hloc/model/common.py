@@ -58,17 +58,6 @@ def map_pair_grid(fn: Callable[[Tensor, GridSize], Any], x0: Tensor, x1: Tensor,
     return fn(x0, hw0), fn(x1, hw1)
 
 
-def channels_first(tokens: Tensor) -> Tensor:
-    """(B, L, C) -> contiguous (B, C, L). At inference one 2-D transpose per image: PyTorch has a blocked
-    kernel for those, while a batched 3-D transposed copy is ~10x slower on the CPU."""
-    if torch.is_grad_enabled() or not tokens.is_contiguous():
-        return tokens.transpose(1, 2).contiguous()
-    out = tokens.new_empty(tokens.shape[0], tokens.shape[2], tokens.shape[1])
-    for image, src in zip(out, tokens):
-        image.copy_(src.t())
-    return out
-
-
 def tokens_to_map(tokens: Tensor, hw: GridSize) -> Tensor:
     """(B, H*W, C) row-major tokens -> (B, C, H, W)."""
     b, _, c = tokens.shape

@@ -13,19 +13,23 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import MambaConfig
-from .common import GridSize, _fused_dtype, channels_first, map_pair
+from .common import GridSize, _fused_dtype, map_pair
 from .scan import selective_scan
 
 
 def depthwise_conv_silu(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """SiLU(depthwise 'same' conv1d) of (B, C, L) with a (C, 1, k) weight, no bias; one oneDNN kernel
-    (conv with the SiLU post-op) at CPU inference."""
+    """SiLU(depthwise 'same' conv1d) of time-major (B, L, C) tokens with a (C, 1, k) weight, no bias ->
+    (B, L, C). At CPU inference one oneDNN kernel (conv with the SiLU post-op) that reads and writes the
+    tokens in place of a channels-last (B, C, 1, L) image, so nothing is transposed."""
     dtype = _fused_dtype(x)
     if dtype is not None:
-        return torch.ops.mkldnn._convolution_pointwise(
-            x.to(dtype).unsqueeze(2), weight.to(dtype).unsqueeze(2), None, [0, weight.shape[-1] // 2], [1, 1],
-            [1, 1], weight.shape[0], "swish", [], "").squeeze(2)
-    return F.silu(F.conv1d(x, weight, padding=weight.shape[-1] // 2, groups=weight.shape[0]))
+        image = x.to(dtype).transpose(1, 2).unsqueeze(2)  # (B, C, 1, L), channels-last strides
+        out = torch.ops.mkldnn._convolution_pointwise(
+            image, weight.to(dtype).unsqueeze(2), None, [0, weight.shape[-1] // 2], [1, 1], [1, 1],
+            weight.shape[0], "swish", [], "")
+        return out.squeeze(2).transpose(1, 2)
+    y = F.conv1d(x.transpose(1, 2), weight, padding=weight.shape[-1] // 2, groups=weight.shape[0])
+    return F.silu(y).transpose(1, 2)
 
 
 class MambaVisionMixer(nn.Module):
@@ -59,32 +63,33 @@ class MambaVisionMixer(nn.Module):
         return proj
 
     def _branch(self, xz: torch.Tensor, suffix: str) -> torch.Tensor:
-        """One scan direction on (B, d_inner, L) channel-first activations -> (B, d_inner, L).
+        """One scan direction on time-major (B, L, d_inner) activations -> (B, L, d_inner).
 
-        Channel-first throughout (the scan's layout): the projections are ``W @ x`` products, so nothing
-        is transposed here.
+        Time-major throughout (the layout of the projections and of the CPU scan kernel); the scan's
+        (B, D, L) arguments are transposed views.
         """
         # conv1d_x on channels 0..127 and conv1d_z on 128..255: one depthwise conv over both halves
         weight = torch.cat([getattr(self, f"conv1d_x{suffix}").weight, getattr(self, f"conv1d_z{suffix}").weight])
-        x, z = depthwise_conv_silu(xz, weight).chunk(2, dim=1)
+        x, z = depthwise_conv_silu(xz, weight).chunk(2, dim=-1)
         x_proj, dt_proj = getattr(self, f"x_proj{suffix}"), getattr(self, f"dt_proj{suffix}")
         n, rank = self.cfg.d_state, self.cfg.dt_rank
-        dt_low, B, C = torch.matmul(x_proj.weight, x).split([rank, n, n], dim=1)
-        dt = torch.matmul(dt_proj.weight, dt_low)
+        dt_low, B, C = F.linear(x, x_proj.weight).split([rank, n, n], dim=-1)
+        dt = F.linear(dt_low, dt_proj.weight)
         A = -torch.exp(getattr(self, f"A_log{suffix}").float())
         # dt_proj's bias is added by dt_proj and again by the scan as delta_bias (quirk): twice, in the scan
-        y = selective_scan(x, dt, A, B, C, getattr(self, f"D{suffix}").float(),
-                           delta_bias=2 * dt_proj.bias.float(), delta_softplus=True)
-        return torch.cat([y.to(z.dtype), z], dim=1)  # concat, not gate, of SiLU(conv(z)) (MambaVision)
+        y = selective_scan(x.transpose(1, 2), dt.transpose(1, 2), A, B.transpose(1, 2), C.transpose(1, 2),
+                           getattr(self, f"D{suffix}").float(), delta_bias=2 * dt_proj.bias.float(),
+                           delta_softplus=True)
+        return torch.cat([y.transpose(1, 2).to(z.dtype), z], dim=-1)  # concat, not gate, of SiLU(conv(z)) (MambaVision)
 
     def forward_single(self, u: torch.Tensor) -> torch.Tensor:
-        xz = channels_first(self.in_proj(u))
+        xz = self.in_proj(u)
         y = self._branch(xz, "")
         if self.cfg.bidirectional:
-            y = y + self._branch(xz.flip(-1), "_b").flip(-1)
+            y = y + self._branch(xz.flip(1), "_b").flip(1)
             if self.cfg.divide_output:
                 y = y / 2
-        return torch.matmul(y.transpose(1, 2), self.out_proj.weight.t())
+        return self.out_proj(y)
 
     def forward(self, x0: torch.Tensor, x1: torch.Tensor, hw0: GridSize, hw1: GridSize):
         return map_pair(self.forward_single, x0, x1)

@@ -183,9 +183,9 @@ def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Optional[Te
         f32 = torch.float32
         # channel blocks of LANES need time-major (b, l, d) inputs; any other d takes the per-row kernel
         time_major = d % mod.LANES == 0
-        if time_major:
+        if time_major:  # (the Mamba mixer passes transposed views of time-major tensors: no copies then)
             dt = _delta(delta.transpose(1, 2), delta_bias, delta_softplus, f32, channel_dim=-1).contiguous()
-            uf = u.to(f32).transpose(1, 2).contiguous()
+            uf = u.transpose(1, 2).to(f32).contiguous()
         else:
             dt = _delta(delta, delta_bias, delta_softplus, f32).contiguous()  # vectorised softplus in torch
             uf = u.to(f32).contiguous()
