@@ -55,6 +55,26 @@ def test_chunked_coarse_selection_equals_full_matrix(mode: str, cached: bool) ->
             torch.testing.assert_close(new["mconf"], ref["mconf"], rtol=1e-5, atol=1e-10)
 
 
+@pytest.mark.parametrize("skip_softmax", [True, False])
+def test_chunked_selection_when_the_first_row_maximum_is_not_its_columns(skip_softmax: bool) -> None:
+    """Row 0 ties at columns 0 and 1, column 0's maximum is in row 1: the match of row 0 is column 1 (the
+    first j that is both a row and a column maximum), which the chunked path finds on its tie path."""
+    f0 = torch.zeros(1, 2, 256)
+    f1 = torch.zeros(1, 2, 256)
+    f0[0, 0, 0], f0[0, 1, 1] = 1.0, 2.0  # rows e1, 2 e2
+    f1[0, 0, :2] = torch.tensor([1.0, 1.0])  # e1 + e2: logits 1 (row 0), 2 (row 1)
+    f1[0, 1, :2] = torch.tensor([1.0, -1.0])  # e1 - e2: logits 1 (row 0), -2 (row 1)
+    f0, f1 = f0 * 16, f1 * 16
+    cm = CoarseMatching(CoarseMatchingConfig(skip_softmax=skip_softmax, fp16matmul=False, thr=-1e9 if skip_softmax
+                                             else 0.0, border_rm=0), chunk_rows=1)
+    ref = cm.select(cm.similarity(f0, f1), (1, 2), (1, 2))
+    new = cm.select_chunked(f0, f1, (1, 2), (1, 2))
+    assert ref["i_ids"].tolist() == [0, 1] and ref["j_ids"].tolist() == [1, 0]
+    for key in ("i_ids", "j_ids"):
+        assert torch.equal(ref[key], new[key])
+    torch.testing.assert_close(new["mconf"], ref["mconf"], rtol=1e-5, atol=0)
+
+
 def test_chunked_opt_selection_under_heavy_ties() -> None:
     """Near-constant features (random weights do this) give rows with hundreds of tied bf16 logits."""
     g = torch.Generator().manual_seed(3)

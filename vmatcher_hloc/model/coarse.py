@@ -141,8 +141,8 @@ class CoarseMatching(nn.Module):
             for k in range(len(starts)):  # pass 1
                 value = block(k)
                 col_max = value.amax(0) if col_max is None else torch.maximum(col_max, value.amax(0))
-                if not full:  # Opt: the row maxima are final already
-                    row_max.append(value.amax(1))
+                if not full:  # Opt: the row maxima (and their first positions) are final already
+                    row_max.append(value.max(1))
                 if cache:
                     blocks.append(value)
             col_norm = col_lse.result() if full else None
@@ -155,24 +155,31 @@ class CoarseMatching(nn.Module):
                 if full:
                     value = blocks[k] if cache else block(k)
                     score = value - col_norm
-                    top = score.amax(1)
+                    top, arg = score.max(1)
                 else:
-                    top = row_max[k]
+                    top, arg = row_max[k]
                 cand = (valid0[start:start + rows] & torch.isin(top, col_best)).nonzero()[:, 0]
                 if not len(cand):
                     continue
-                # Opt: recompute the block (same shape: the same bits; a GEMM of fewer rows may round differently)
-                sub = (score if full else block(k))[cand]
-                found, j = ((sub == top[cand, None]) & (sub == col_best)).max(1)  # first j per row, as select()
-                hit = found.nonzero()[:, 0]
-                i, j = cand[hit], j[hit]
+                # the first maximum of a row (torch.max's index) is the match when it is also its column's
+                # maximum: select() takes the first j that is both
+                direct = col_best[arg[cand]] == top[cand]
+                i, j = cand[direct], arg[cand[direct]]
+                ties = cand[~direct]  # tied row maxima whose first occurrence is not a column maximum
+                if len(ties):
+                    # Opt: recompute the whole block (same shape: the same bits; fewer rows may round differently)
+                    sub = (score if full else block(k))[ties]
+                    found, j_tie = ((sub == top[ties, None]) & (sub == col_best)).max(1)
+                    hit = found.nonzero()[:, 0]
+                    i, order = torch.cat([i, ties[hit]]).sort()
+                    j = torch.cat([j, j_tie[hit]])[order]
                 if full:  # conf = softmax over L * softmax over S at (i, j)
                     sim = (value[i, j] + row_lse[k][i]) / 2
                     conf = (sim - row_lse[k][i]).exp() * (sim - col_norm[j]).exp()
                     above = conf > cfg.thr
                     i, j, conf = i[above], j[above], conf[above]
                 else:
-                    conf = sub[hit, j].float()
+                    conf = top[i].float()
                 out["b_ids"].append(torch.full_like(i, b))
                 for key, v in (("i_ids", i + start), ("j_ids", j), ("mconf", conf)):
                     out[key].append(v)
