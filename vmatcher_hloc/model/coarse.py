@@ -137,12 +137,19 @@ class CoarseMatching(nn.Module):
                     row_lse.append(_logsumexp_rows(sim))
                 return 2 * sim - row_lse[k][:, None]
 
-            col_max, row_max = None, []
-            for k in range(len(starts)):  # pass 1
+            # results of pass 1 go into buffers allocated once: small tensors allocated between the large
+            # blocks fragment the heap (measured: +0.7 GB peak RSS at 1184 px in some runs)
+            col_max = None
+            row_top, row_arg = None, torch.empty(length, dtype=torch.long, device=feat0.device)
+            for k, start in enumerate(starts):  # pass 1
                 value = block(k)
-                col_max = value.amax(0) if col_max is None else torch.maximum(col_max, value.amax(0))
+                if col_max is None:
+                    col_max = value.amax(0)
+                    row_top = value.new_empty(length)
+                else:
+                    torch.maximum(col_max, value.amax(0), out=col_max)
                 if not full:  # Opt: the row maxima (and their first positions) are final already
-                    row_max.append(value.max(1))
+                    torch.max(value, 1, out=(row_top[start:start + rows], row_arg[start:start + rows]))
                 if cache:
                     blocks.append(value)
             col_norm = col_lse.result() if full else None
@@ -157,7 +164,7 @@ class CoarseMatching(nn.Module):
                     score = value - col_norm
                     top, arg = score.max(1)
                 else:
-                    top, arg = row_max[k]
+                    top, arg = row_top[start:start + rows], row_arg[start:start + rows]
                 cand = (valid0[start:start + rows] & torch.isin(top, col_best)).nonzero()[:, 0]
                 if not len(cand):
                     continue
