@@ -169,3 +169,29 @@ def test_shipped_configs_parse_and_lr_schedule():
     assert lr_at(o.total_steps, o) == pytest.approx(o.lr * o.min_lr_ratio)
     with pytest.raises(TrainConfigError, match="unknown key"):
         load_config(None, ["optim.lrr=1"])
+
+
+def test_padded_inputs_run_the_stack_on_the_valid_region(tmp_path):
+    """With padding masks the stack sees only the unpadded top-left region (reference): inside it the
+    features equal the stack run on the cropped backbone tokens, outside they are zero."""
+    from vmatcher_hloc.model.blocks import run_blocks
+    from vmatcher_hloc.model.common import map_to_tokens
+    from vmatcher_hloc.train.forward import valid_region
+
+    _write_megadepth_scene(tmp_path)
+    batch = default_collate([MegaDepthDataset(tmp_path, tmp_path / "scene.npz", img_resize=64, depth_pad=200)[0]])
+    assert valid_region(batch["mask0"], "mask0") == (6, 8) and valid_region(None, "mask0") is None
+    net = _tiny_net().eval()
+    with torch.no_grad():
+        enc = net.encode(batch["image0"], batch["image1"], (6, 8), (6, 8))
+        feats = [net.backbone(batch[k])["feats_c"][..., :6, :8] for k in ("image0", "image1")]
+        x0, x1 = (net.norm_i(map_to_tokens(f)) for f in feats)
+        ref0, _ = run_blocks(net.vim_layers, net.norm_f, x0, x1, (6, 8), (6, 8))
+    grid = enc["feat_c0"].view(1, 8, 8, -1)
+    torch.testing.assert_close(grid[:, :6].reshape(1, 48, -1), ref0)
+    assert not grid[:, 6:].any() and enc["hw0_c"] == (8, 8)
+    with pytest.raises(ValueError, match="within the coarse grid"):
+        net.encode(batch["image0"], batch["image1"], (9, 8), None)
+    two = torch.stack([batch["mask0"][0], torch.ones(8, 8, dtype=torch.bool)])
+    with pytest.raises(ValueError, match="batch_size 1"):
+        valid_region(two, "mask0")

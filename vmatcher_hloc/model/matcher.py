@@ -13,7 +13,7 @@ from ..config import VMatcherConfig
 from .backbone import VGGBackbone
 from .blocks import RMSNorm, build_blocks, run_blocks
 from .coarse import CoarseMatching
-from .common import map_pair, map_to_tokens
+from .common import GridSize, map_pair, map_to_tokens
 from .fine import FineMatching, FinePreprocess
 
 
@@ -25,6 +25,24 @@ def check_image_size(image: torch.Tensor, name: str) -> None:
         raise ValueError(f"{name} is {h}x{w}: VMatcher needs height and width that are multiples of 8")
     if h < 32 or w < 32:
         raise ValueError(f"{name} is {h}x{w}: VMatcher needs at least 32 px per side")
+
+
+def _check_valid(valid: GridSize | None, full: GridSize, name: str) -> GridSize:
+    if valid is None:
+        return full
+    valid = (int(valid[0]), int(valid[1]))
+    if not (0 < valid[0] <= full[0] and 0 < valid[1] <= full[1]):
+        raise ValueError(f"{name}={valid} must lie within the coarse grid {full} (and not be empty)")
+    return valid
+
+
+def _pad_tokens(tokens: torch.Tensor, hw: GridSize, full: GridSize) -> torch.Tensor:
+    """(B, h*w, C) tokens of the top-left h x w of a grid -> (B, H*W, C), zeros outside."""
+    if tuple(hw) == tuple(full):
+        return tokens
+    out = tokens.new_zeros(tokens.shape[0], full[0], full[1], tokens.shape[-1])
+    out[:, :hw[0], :hw[1]] = tokens.view(tokens.shape[0], hw[0], hw[1], -1)
+    return out.view(tokens.shape[0], full[0] * full[1], -1)
 
 
 def _nan_to_zero(x: torch.Tensor) -> torch.Tensor:
@@ -49,14 +67,24 @@ class VMatcher(nn.Module):
         self.coarse_matching = CoarseMatching(config.coarse)
         self.fine_matching = FineMatching(config.fine)
 
-    def encode(self, image0: torch.Tensor, image1: torch.Tensor) -> dict:
-        """Backbone and layer stack -> coarse features after ``norm_f`` (fp32) and the fine backbone taps."""
+    def encode(self, image0: torch.Tensor, image1: torch.Tensor, valid_hw0: GridSize | None = None,
+               valid_hw1: GridSize | None = None) -> dict:
+        """Backbone and layer stack -> coarse features after ``norm_f`` (fp32) and the fine backbone taps.
+
+        ``valid_hw0``/``valid_hw1``: the coarse grid of the unpadded top-left region of zero-padded inputs
+        (training on padded MegaDepth images): the stack then runs on that region only and its output is
+        zero-padded back to the full grid, as the reference does when ``mask0``/``mask1`` are given.
+        """
         for name, image in (("image0", image0), ("image1", image1)):
             check_image_size(image, name)
         feats0, feats1 = map_pair(self.backbone, image0, image1)
         hw0_c, hw1_c = tuple(feats0["feats_c"].shape[2:]), tuple(feats1["feats_c"].shape[2:])
-        x0, x1 = map_pair(lambda f: self.norm_i(map_to_tokens(f)), feats0["feats_c"], feats1["feats_c"])
-        feat_c0, feat_c1 = run_blocks(self.vim_layers, self.norm_f, x0, x1, hw0_c, hw1_c)
+        valid0, valid1 = (_check_valid(v, hw, name) for v, hw, name in
+                          ((valid_hw0, hw0_c, "valid_hw0"), (valid_hw1, hw1_c, "valid_hw1")))
+        x0, x1 = map_pair(lambda f: self.norm_i(map_to_tokens(f)), feats0["feats_c"][..., :valid0[0], :valid0[1]],
+                          feats1["feats_c"][..., :valid1[0], :valid1[1]])
+        feat_c0, feat_c1 = run_blocks(self.vim_layers, self.norm_f, x0, x1, valid0, valid1)
+        feat_c0, feat_c1 = _pad_tokens(feat_c0, valid0, hw0_c), _pad_tokens(feat_c1, valid1, hw1_c)
         if self.config.replace_nan:
             feat_c0, feat_c1 = _nan_to_zero(feat_c0), _nan_to_zero(feat_c1)
         stride = self.config.backbone.resolution_ratio

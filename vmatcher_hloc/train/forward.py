@@ -25,6 +25,19 @@ def masked_similarity(net, feat0: torch.Tensor, feat1: torch.Tensor, mask0: torc
     return sim.softmax(1) * sim.softmax(2)
 
 
+def valid_region(mask: torch.Tensor | None, name: str) -> tuple[int, int] | None:
+    """The coarse (rows, cols) of the unpadded top-left region marked by a padding mask (N, h, w), which
+    the stack then runs on (reference); None without a mask. All samples of a batch must share it (the
+    reference trains MegaDepth with batch size 1)."""
+    if mask is None:
+        return None
+    rows, cols = mask.any(2).sum(1), mask.any(1).sum(1)
+    if bool((rows != rows[0]).any() or (cols != cols[0]).any()):
+        raise ValueError(f"{name}: the samples of this batch have different unpadded regions "
+                         f"({rows.tolist()} rows, {cols.tolist()} columns); train padded data with batch_size 1")
+    return int(rows[0]), int(cols[0])
+
+
 def sample_fine_training_matches(pred: dict, spv: dict, n_pairs: int, num_cells: int,
                                  train_coarse_percent: float = 0.3,
                                  pad_num_gt_min: int = 200) -> dict[str, torch.Tensor]:
@@ -53,7 +66,7 @@ def training_forward(net, batch: dict, train_coarse_percent: float | None = None
     """-> (out with ``conf_matrix``, ``conf_matrix_f``, ``sim_matrix_ff`` and the fine ids; coarse
     supervision; fine supervision)."""
     cfg = net.config.coarse
-    enc = net.encode(batch["image0"], batch["image1"])
+    enc = net.encode(batch["image0"], batch["image1"], *(valid_region(batch.get(k), k) for k in ("mask0", "mask1")))
     hw0_c, hw1_c = enc["hw0_c"], enc["hw1_c"]
     spv = coarse_supervision(batch, hw0_c, hw1_c)
     conf = masked_similarity(net, enc["feat_c0"], enc["feat_c1"], batch.get("mask0"), batch.get("mask1"))
