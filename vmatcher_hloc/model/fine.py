@@ -47,7 +47,7 @@ def gather_windows(feature_map: torch.Tensor, b_ids: torch.Tensor, cell_ids: tor
     return windows.reshape(len(cell_ids), size * size, -1)
 
 
-_NUMBA = OptionalKernels(f"{__package__}._fine_numba", "fine windows", "the PyTorch path", logger)
+_NUMBA = OptionalKernels(f"{__package__}._fine_numba", "fine-stage kernels", "the PyTorch path", logger)
 
 
 def _source_pixels(first: torch.Tensor, size: int, length: int) -> tuple[torch.Tensor, torch.Tensor]:
