@@ -55,6 +55,20 @@ def test_chunked_coarse_selection_equals_full_matrix(mode: str, cached: bool) ->
             torch.testing.assert_close(new["mconf"], ref["mconf"], rtol=1e-5, atol=1e-10)
 
 
+def test_logsumexp_helpers_with_far_below_maximum_logits() -> None:
+    """The blockwise logsumexps clamp exp's argument (subnormal exps are 15-20x slower on the CPU): the
+    result is still torch.logsumexp's, for logits spread over thousands (sharp dual-softmax features)."""
+    from vmatcher_hloc.model.coarse import _logsumexp_rows, _OnlineLogSumExp
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(300, 500, generator=g) * 400
+    torch.testing.assert_close(_logsumexp_rows(x), torch.logsumexp(x, 1), rtol=0, atol=1e-4)
+    online = _OnlineLogSumExp()
+    for block in x.split(70):
+        online.update(block)
+    torch.testing.assert_close(online.result(), torch.logsumexp(x, 0), rtol=0, atol=1e-4)
+
+
 @pytest.mark.parametrize("skip_softmax", [True, False])
 def test_chunked_selection_when_the_first_row_maximum_is_not_its_columns(skip_softmax: bool) -> None:
     """Row 0 ties at columns 0 and 1, column 0's maximum is in row 1: the match of row 0 is column 1 (the

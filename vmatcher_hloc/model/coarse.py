@@ -27,10 +27,21 @@ def cell_coordinates(ids: torch.Tensor, hw: GridSize, scale: float | torch.Tenso
     return torch.stack([ids % hw[1], torch.div(ids, hw[1], rounding_mode="floor")], dim=1) * scale
 
 
+# exp(x - max) is evaluated with x - max clamped here: below it exp underflows to subnormals, which made
+# torch's CPU exp 15-20x slower (most logits of a row lie far below its maximum). The clamped terms are
+# < 1.7e-38 next to the maximum's exp(0) = 1, so the sums (and logsumexps) come out the same.
+EXP_FLOOR = -87.0
+
+
+def _exp_shifted(x: torch.Tensor, top: torch.Tensor) -> torch.Tensor:
+    """exp(max(x - top, EXP_FLOOR)), in a new tensor."""
+    return (x - top).clamp_(min=EXP_FLOOR).exp_()
+
+
 def _logsumexp_rows(x: torch.Tensor) -> torch.Tensor:
     """logsumexp over dim 1 of a 2-D block (torch.logsumexp is several times slower on the CPU)."""
     top = x.max(1, keepdim=True).values
-    return (x - top).exp().sum(1).log() + top[:, 0]
+    return _exp_shifted(x, top).sum(1).log() + top[:, 0]
 
 
 class _OnlineLogSumExp:
@@ -42,7 +53,7 @@ class _OnlineLogSumExp:
 
     def update(self, block: torch.Tensor) -> None:
         block_max = block.max(0).values
-        block_sum = (block - block_max).exp().sum(0)
+        block_sum = _exp_shifted(block, block_max).sum(0)
         if self.max is None:
             self.max, self.sum = block_max, block_sum
             return
