@@ -162,8 +162,10 @@ def selective_scan_ref(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor
 
 
 def _scan_cuda(fn: Callable, u, delta, A, B, C, D, delta_bias, delta_softplus) -> Tensor:
-    # The kernel wants delta / variable B, C in u's dtype and fp32 A, D, delta_bias.
-    return fn(u, delta.to(u.dtype), A.float(), B.to(u.dtype), C.to(u.dtype),
+    # The kernel wants delta / variable B, C in u's dtype and fp32 A, D, delta_bias, and (B, D, L) memory
+    # (the Mamba mixer passes transposed views of time-major tensors).
+    u = u.contiguous()
+    return fn(u, delta.to(u.dtype).contiguous(), A.float(), B.to(u.dtype).contiguous(), C.to(u.dtype).contiguous(),
               D=None if D is None else D.float(), z=None,
               delta_bias=None if delta_bias is None else delta_bias.float(),
               delta_softplus=delta_softplus, return_last_state=False)
