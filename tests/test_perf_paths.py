@@ -11,7 +11,6 @@ import torch.nn.functional as F
 
 from vmatcher_hloc import load_model
 from vmatcher_hloc.config import CoarseMatchingConfig, FineMatchingConfig, get_config
-from vmatcher_hloc.model import VMatcher
 from vmatcher_hloc.model.backbone import VGGBackbone
 from vmatcher_hloc.model.blocks import Block, use_fused_add_norm
 from vmatcher_hloc.model.coarse import CoarseMatching

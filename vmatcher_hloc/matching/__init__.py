@@ -7,7 +7,6 @@ return value; ``confs`` holds the VMatcher confs. CLI: ``vmatcher-hloc match --i
 from __future__ import annotations
 
 import argparse
-import copy
 from pathlib import Path
 
 from .confs import confs, get_conf, make_conf

@@ -12,7 +12,7 @@ from ._scan_numba import expf
 
 @njit(nogil=True, cache=True, boundscheck=False)
 def bilinear_windows_bf16(x, b_ids, row_ids, row_w, col_ids, col_w, out, m0, m1):
-    """out[m, k, l] = sum over the 2 x 2 source pixels of row_w[m, k, a] col_w[m, l, c] x[b, row, col]:
+    """out[m, k, k2] = sum over the 2 x 2 source pixels of row_w[m, k, a] col_w[m, k2, c] x[b, row, col]:
     the windows of a bilinear up2 of ``x`` taken at given full-resolution rows / columns, for matches
     [m0, m1). x: (B, H, W, C) bf16 bits; row_ids / col_ids: (M, S, 2) source indices; row_w / col_w:
     (M, S, 2) float32 weights (0 for pixels in the zero padding); out: (M, S, S, C) bf16 bits.
@@ -24,13 +24,14 @@ def bilinear_windows_bf16(x, b_ids, row_ids, row_w, col_ids, col_w, out, m0, m1)
         for k in range(size):
             r0, r1 = row_ids[m, k, 0], row_ids[m, k, 1]
             u0, u1 = row_w[m, k, 0], row_w[m, k, 1]
-            for l in range(size):
-                c0, c1 = col_ids[m, l, 0], col_ids[m, l, 1]
-                w00, w01, w10, w11 = u0 * col_w[m, l, 0], u0 * col_w[m, l, 1], u1 * col_w[m, l, 0], u1 * col_w[m, l, 1]
+            for k2 in range(size):
+                c0, c1 = col_ids[m, k2, 0], col_ids[m, k2, 1]
+                v0, v1 = col_w[m, k2, 0], col_w[m, k2, 1]
+                w00, w01, w10, w11 = u0 * v0, u0 * v1, u1 * v0, u1 * v1
                 for ch in range(channels):  # contiguous channels: vectorised
                     v = (w00 * bf16_to_f32(x[b, r0, c0, ch]) + w01 * bf16_to_f32(x[b, r0, c1, ch])
                          + w10 * bf16_to_f32(x[b, r1, c0, ch]) + w11 * bf16_to_f32(x[b, r1, c1, ch]))
-                    out[m, k, l, ch] = f32_to_bf16(v)
+                    out[m, k, k2, ch] = f32_to_bf16(v)
 
 
 def windows_bf16(x: np.ndarray, b_ids: np.ndarray, row_ids: np.ndarray, row_w: np.ndarray,
