@@ -80,7 +80,8 @@ class MambaVisionMixer(nn.Module):
         y = selective_scan(x.transpose(1, 2), dt.transpose(1, 2), A, B.transpose(1, 2), C.transpose(1, 2),
                            getattr(self, f"D{suffix}").float(), delta_bias=2 * dt_proj.bias.float(),
                            delta_softplus=True)
-        return torch.cat([y.transpose(1, 2).to(z.dtype), z], dim=-1)  # concat, not gate, of SiLU(conv(z)) (MambaVision)
+        # concat, not gate, of SiLU(conv(z)) (MambaVision)
+        return torch.cat([y.transpose(1, 2).to(z.dtype), z], dim=-1)
 
     def forward_single(self, u: torch.Tensor) -> torch.Tensor:
         xz = self.in_proj(u)
