@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import functools
-from typing import Callable
+import logging
 
 import numpy as np
 import torch
@@ -11,9 +10,11 @@ from torch import nn
 
 from ..config import VMatcherConfig
 from .attention import DownsampledAttention
-from .common import GridSize, map_pair, map_pair_grid
+from .common import GridSize, OptionalKernels, map_pair, map_pair_grid
 from .mamba import MambaVisionMixer
 from .mlp import GatedMLP
+
+logger = logging.getLogger(__name__)
 
 
 class RMSNorm(nn.Module):
@@ -30,60 +31,31 @@ class RMSNorm(nn.Module):
         return y.to(out_dtype or x.dtype)
 
 
-@functools.lru_cache(maxsize=None)
-def _add_norm_kernel() -> Callable | None:
-    """numba kernel for :func:`fused_add_rms_norm` (rows split over threads), or None (numba missing or
-    broken: plain ops)."""
-    try:
-        import numba
+_NUMBA = OptionalKernels(f"{__package__}._blocks_numba", "fused add + RMSNorm", "plain PyTorch ops", logger)
 
-        from ._numba_util import bf16_to_f32, f32_to_bf16, run_split
-    except ImportError:
-        return None
 
-    @numba.njit(nogil=True, cache=True, boundscheck=False)
-    def add_rms_norm_bf16(x, residual, weight, eps, out_residual, out, r0, r1):  # pragma: no cover (compiled)
-        """Rows [r0, r1) of C: r = bf16(x) + residual; out = bf16(r * rsqrt(mean(r^2) + eps) * weight), bf16
-        as uint16 bits (numba has no bf16), rounded to nearest even like torch."""
-        c = x.shape[1]
-        for i in range(r0, r1):
-            ss = np.float32(0.0)
-            for k in range(c):
-                v = bf16_to_f32(x[i, k]) + residual[i, k]
-                out_residual[i, k] = v
-                ss += v * v
-            rstd = np.float32(1.0) / np.sqrt(ss / np.float32(c) + eps)
-            for k in range(c):
-                out[i, k] = f32_to_bf16(out_residual[i, k] * rstd * weight[k])
-
-    def run(x, residual, weight, eps, out_residual, out):
-        run_split(add_rms_norm_bf16, x.shape[0], torch.get_num_threads(), x, residual, weight, eps,
-                  out_residual, out)
-
-    return run
+def bf16_rows(t: torch.Tensor) -> np.ndarray:
+    """A contiguous tensor as (N, C) numpy rows; bf16 as its uint16 bits (numba has no bf16)."""
+    rows = t.view(-1, t.shape[-1])
+    return rows.view(torch.int16).numpy().view(np.uint16) if t.dtype == torch.bfloat16 else rows.numpy()
 
 
 def use_fused_add_norm(x: torch.Tensor, residual: torch.Tensor) -> bool:
     """The bf16 inference case: bf16 mixer output, fp32 residual stream, on the CPU, no autograd."""
     return (not torch.is_grad_enabled() and x.device.type == "cpu" and x.dtype == torch.bfloat16
             and residual.dtype == torch.float32 and x.is_contiguous() and residual.is_contiguous()
-            and x.shape == residual.shape and _add_norm_kernel() is not None)
+            and x.shape == residual.shape and _NUMBA.get() is not None)
 
 
 def fused_add_rms_norm(x: torch.Tensor, residual: torch.Tensor, weight: torch.Tensor,
-                       eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+                       eps: float) -> tuple[torch.Tensor, torch.Tensor] | None:
     """(RMSNorm(x + residual) in bf16, x + residual in fp32) in one pass over the rows (the residual add,
     the fp32 norm and the bf16 rounding each cost a pass over the (B, L, 256) stream otherwise)."""
-    c = x.shape[-1]
     out_residual = torch.empty(x.shape, dtype=torch.float32)
     out = torch.empty(x.shape, dtype=torch.bfloat16)
-
-    def rows(t: torch.Tensor) -> np.ndarray:  # (N, C) numpy view; bf16 as its uint16 bits
-        return t.view(torch.int16).view(-1, c).numpy().view(np.uint16) if t.dtype == torch.bfloat16 else \
-            t.view(-1, c).numpy()
-
-    _add_norm_kernel()(rows(x), rows(residual), weight.detach().float().numpy(), np.float32(eps),
-                       rows(out_residual), rows(out))
+    if not _NUMBA.run("add_rms_norm", bf16_rows(x), bf16_rows(residual), weight.detach().float().numpy(),
+                      np.float32(eps), bf16_rows(out_residual), bf16_rows(out), torch.get_num_threads()):
+        return None  # the kernel failed (warned once): the caller takes the plain ops
     return out, out_residual
 
 
@@ -132,7 +104,9 @@ class Block(nn.Module):
 
     def _prenorm(self, x: torch.Tensor, residual: torch.Tensor | None):
         if residual is not None and use_fused_add_norm(x, residual):
-            return fused_add_rms_norm(x, residual, self.norm.weight, self.norm.eps)
+            fused = fused_add_rms_norm(x, residual, self.norm.weight, self.norm.eps)
+            if fused is not None:
+                return fused
         residual = x if residual is None else x + residual
         if self.residual_in_fp32:
             residual = residual.float()
