@@ -1,0 +1,57 @@
+"""Time the blockwise coarse selection (``CoarseMatching.select_chunked``) on synthetic features.
+
+    python benchmarks/bench_coarse.py [--grids 60x80 111x148] [--scale 3.0] [--runs 5]
+
+The features are a shared random base plus noise, times ``--scale``: larger scales give sharper logits,
+whose exps mostly underflow (the case the logsumexp clamp is for). Prints median / min ms per mode (full
+dual softmax and Opt logits, bf16 autocast as the CPU inference runs) and the number of matches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported (see README, Performance)
+
+import torch  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from vmatcher_hloc.config import get_config  # noqa: E402
+from vmatcher_hloc.model.coarse import CoarseMatching  # noqa: E402
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--grids", nargs="+", default=["60x80", "111x148"], help="coarse grids HxW")
+    parser.add_argument("--scale", type=float, default=3.0)
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    g = torch.Generator().manual_seed(0)
+    for grid in args.grids:
+        hw = tuple(int(v) for v in grid.split("x"))
+        length = hw[0] * hw[1]
+        base = torch.randn(1, length, 256, generator=g)
+        f0, f1 = ((base + 0.5 * torch.randn(1, length, 256, generator=g)) * args.scale for _ in range(2))
+        for mode, opt in (("full", False), ("opt", True)):
+            matching = CoarseMatching(get_config("vmatcher-t", opt=opt).coarse)
+            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+                out = matching.select_chunked(f0, f1, hw, hw)
+                times = []
+                for _ in range(args.runs):
+                    t = time.perf_counter()
+                    matching.select_chunked(f0, f1, hw, hw)
+                    times.append(time.perf_counter() - t)
+            print(f"{grid} {mode}: median {statistics.median(times) * 1e3:.0f} ms, min {min(times) * 1e3:.0f} ms, "
+                  f"{len(out['i_ids'])} matches")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
