@@ -2,7 +2,6 @@
 
 Importing this module requires numba (the kernels' modules are imported lazily and fall back to PyTorch).
 
-
 Items are split over Python threads running the nogil kernel rather than numba's ``parallel=True``: numba's
 'omp' threading layer (the one picked here, without TBB) made the PyTorch ops that follow a kernel call
 20-50x slower for seconds on a 2-core machine (its worker kept burning a core alongside every torch op),

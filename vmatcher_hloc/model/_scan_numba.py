@@ -90,7 +90,8 @@ def scan_lanes(u, dt, A, Bt, Ct, D, out, r0, r1):
 
     u, dt, out: (b, l, d) float32 C-contiguous with d a multiple of LANES; A: (d, n); Bt, Ct: (b, l, n);
     D: (d,). Per step the n states of LANES channels are LANES-wide vector FMAs with no horizontal sum
-    (the state-vectorised kernel spends most of a step reducing 16 products to one output), ~2.7x faster.
+    (the state-vectorised kernel reduces 16 products to one output per step); ~10-15% faster than
+    ``scan_rows`` with 256-bit vectors (measured at B=2, D=128, L=4800).
     """
     nl, nd = u.shape[1], u.shape[2]
     ns = A.shape[1]

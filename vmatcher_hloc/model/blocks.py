@@ -10,7 +10,7 @@ from torch import nn
 
 from ..config import VMatcherConfig
 from .attention import DownsampledAttention
-from .common import GridSize, OptionalKernels, map_pair, map_pair_grid
+from .common import GridSize, OptionalKernels, map_pair, map_pair_grid, numpy_rows
 from .mamba import MambaVisionMixer
 from .mlp import GatedMLP
 
@@ -34,12 +34,6 @@ class RMSNorm(nn.Module):
 _NUMBA = OptionalKernels(f"{__package__}._blocks_numba", "fused add + RMSNorm", "plain PyTorch ops", logger)
 
 
-def bf16_rows(t: torch.Tensor) -> np.ndarray:
-    """A contiguous tensor as (N, C) numpy rows; bf16 as its uint16 bits (numba has no bf16)."""
-    rows = t.view(-1, t.shape[-1])
-    return rows.view(torch.int16).numpy().view(np.uint16) if t.dtype == torch.bfloat16 else rows.numpy()
-
-
 def use_fused_add_norm(x: torch.Tensor, residual: torch.Tensor) -> bool:
     """The bf16 inference case: bf16 mixer output, fp32 residual stream, on the CPU, no autograd."""
     return (not torch.is_grad_enabled() and x.device.type == "cpu" and x.dtype == torch.bfloat16
@@ -53,8 +47,8 @@ def fused_add_rms_norm(x: torch.Tensor, residual: torch.Tensor, weight: torch.Te
     the fp32 norm and the bf16 rounding each cost a pass over the (B, L, 256) stream otherwise)."""
     out_residual = torch.empty(x.shape, dtype=torch.float32)
     out = torch.empty(x.shape, dtype=torch.bfloat16)
-    if not _NUMBA.run("add_rms_norm", bf16_rows(x), bf16_rows(residual), weight.detach().float().numpy(),
-                      np.float32(eps), bf16_rows(out_residual), bf16_rows(out), torch.get_num_threads()):
+    if not _NUMBA.run("add_rms_norm", numpy_rows(x), numpy_rows(residual), weight.detach().float().numpy(),
+                      np.float32(eps), numpy_rows(out_residual), numpy_rows(out), torch.get_num_threads()):
         return None  # the kernel failed (warned once): the caller takes the plain ops
     return out, out_residual
 

@@ -7,6 +7,7 @@ import logging
 from types import ModuleType
 from typing import Any, Callable
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -56,6 +57,13 @@ def map_pair_grid(fn: Callable[[Tensor, GridSize], Any], x0: Tensor, x1: Tensor,
     if hw0 == hw1:
         return map_pair(lambda x: fn(x, hw0), x0, x1)
     return fn(x0, hw0), fn(x1, hw1)
+
+
+def numpy_rows(t: Tensor) -> np.ndarray:
+    """A contiguous CPU tensor as (N, last dim) numpy rows without a copy, for the numba kernels; bf16 as
+    its uint16 bits (numpy and numba have no bf16)."""
+    rows = t.view(-1, t.shape[-1])
+    return rows.view(torch.int16).numpy().view(np.uint16) if t.dtype == torch.bfloat16 else rows.numpy()
 
 
 def tokens_to_map(tokens: Tensor, hw: GridSize) -> Tensor:

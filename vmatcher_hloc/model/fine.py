@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import logging
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from ..config import FineMatchingConfig
 from .backbone import fuse_conv_bn
-from .common import GridSize, OptionalKernels, conv_act, conv_add, map_pair, tokens_to_map
+from .common import GridSize, OptionalKernels, conv_act, conv_add, map_pair, numpy_rows, tokens_to_map
 
 logger = logging.getLogger(__name__)
 
@@ -75,9 +74,9 @@ def _windows_kernel(half: torch.Tensor, b_ids: torch.Tensor, cells: torch.Tensor
     cols, col_w = _source_pixels(cells[1] * stride - pad, size, width)
     nhwc = half.permute(0, 2, 3, 1).contiguous()  # a view for a channels-last map
     out = torch.empty(len(b_ids), size, size, channels, dtype=torch.bfloat16)
-    bits = lambda t: t.view(torch.int16).numpy().view(np.uint16)  # noqa: E731 (numba has no bf16)
-    if not _NUMBA.run("windows_bf16", bits(nhwc), b_ids.numpy(), rows.numpy(), row_w.numpy(), cols.numpy(),
-                      col_w.numpy(), bits(out), torch.get_num_threads()):
+    if not _NUMBA.run("windows_bf16", numpy_rows(nhwc).reshape(nhwc.shape), b_ids.numpy(), rows.numpy(),
+                      row_w.numpy(), cols.numpy(), col_w.numpy(), numpy_rows(out).reshape(out.shape),
+                      torch.get_num_threads()):
         return None
     return out.reshape(len(b_ids), size * size, channels)
 
