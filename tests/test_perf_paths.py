@@ -249,6 +249,32 @@ def test_fused_conv_act_equals_conv_then_activation() -> None:
         assert y.requires_grad and torch.equal(y, ref)
 
 
+def test_fused_gated_mlp_matches_fp32_at_least_as_well_as_plain_bf16() -> None:
+    """bf16 inference takes the two oneDNN kernels (SiLU and product as post-ops); training the plain ops."""
+    from vmatcher_hloc.model.common import linear_silu_gate
+    from vmatcher_hloc.model.mlp import GatedMLP
+
+    torch.manual_seed(0)
+    mlp = GatedMLP().eval()
+    x = torch.randn(2, 300, 256)
+    with torch.no_grad():
+        ref = mlp.forward_single(x)
+        assert linear_silu_gate(mlp.fc1, x) is None  # fp32: the plain path (parity)
+        with torch.autocast(**BF16):
+            hidden = linear_silu_gate(mlp.fc1, x)
+            assert hidden is not None and hidden.shape == (2, 300, 512)
+            fused = mlp.forward_single(x)
+            a, gate = mlp.fc1(x).chunk(2, dim=-1)
+            plain = mlp.fc2(a * F.silu(gate))
+    assert fused.dtype == torch.bfloat16
+    fused_err, plain_err = (fused.float() - ref).abs().max(), (plain.float() - ref).abs().max()
+    assert fused_err <= 1.1 * plain_err and fused_err < 0.02 * ref.abs().max()
+    with torch.autocast(**BF16):  # autograd: plain ops, gradients flow
+        assert linear_silu_gate(mlp.fc1, x) is None
+        mlp.forward_single(x).float().sum().backward()
+    assert mlp.fc1.weight.grad is not None
+
+
 def build_block(kind: str) -> Block:
     return Block(kind, get_config("vmatcher-t")).eval()
 

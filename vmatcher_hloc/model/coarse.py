@@ -124,8 +124,10 @@ class CoarseMatching(nn.Module):
         Opt mode gives exactly the ids and ``mconf`` of the full path (same logits, same tie rules). Full
         mode ranks score = (2 sim - lse_S) - lse_L = log conf; it equals the full path except where conf
         values tie only after rounding. Pass 1: column maxima (and the log-normalisers); pass 2: the
-        mutual test, on the rows whose maximum is some column's maximum. Full mode keeps pass 1's blocks
-        for pass 2 when the matrix has at most ``max_cached`` entries, else recomputes them.
+        mutual test, on the rows whose maximum is some column's maximum. Pass 1's blocks are kept for
+        pass 2 when the matrix has at most ``max_cached`` entries, else recomputed (Opt mode only needs them
+        for rows whose maximum is not where their first maximum lies: with bf16 logits, which take few
+        distinct values, that is some rows of nearly every block).
         """
         cfg, length, rows = self.cfg, feat0.shape[1], self.chunk_rows
         full = not cfg.skip_softmax
@@ -135,7 +137,7 @@ class CoarseMatching(nn.Module):
         out: dict[str, list[torch.Tensor]] = {"b_ids": [], "i_ids": [], "j_ids": [], "mconf": []}
         for b in range(feat0.shape[0]):
             f0, f1 = self._operand(feat0[b:b + 1]), self._operand(feat1[b:b + 1])
-            cache = full and length * f1.shape[1] <= self.max_cached  # Opt blocks are cheap to recompute
+            cache = length * f1.shape[1] <= self.max_cached
             blocks, row_lse, col_lse = [], [], _OnlineLogSumExp()
 
             def block(k: int) -> torch.Tensor:
@@ -185,8 +187,9 @@ class CoarseMatching(nn.Module):
                 i, j = cand[direct], arg[cand[direct]]
                 ties = cand[~direct]  # tied row maxima whose first occurrence is not a column maximum
                 if len(ties):
-                    # Opt: recompute the whole block (same shape: the same bits; fewer rows may round differently)
-                    sub = (score if full else block(k))[ties]
+                    # Opt without the cache: recompute the whole block (same shape: the same bits; fewer
+                    # rows may round differently)
+                    sub = (score if full else blocks[k] if cache else block(k))[ties]
                     found, j_tie = ((sub == top[ties, None]) & (sub == col_best)).max(1)
                     hit = found.nonzero()[:, 0]
                     i, order = torch.cat([i, ties[hit]]).sort()

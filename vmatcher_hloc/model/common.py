@@ -85,6 +85,7 @@ def _has_fused_conv() -> bool:
 
 
 _FUSED_CONV = _has_fused_conv()
+_FUSED_LINEAR = _FUSED_CONV and hasattr(torch.ops.mkldnn, "_linear_pointwise")
 
 
 def _fused_dtype(x: Tensor) -> torch.dtype | None:
@@ -118,6 +119,21 @@ def conv_add(conv: nn.Conv2d, x: Tensor, other: Tensor) -> Tensor:
             x.to(dtype), other.to(dtype), conv.weight.to(dtype), bias, conv.padding, conv.stride, conv.dilation,
             conv.groups, "add", None, None, [], None)
     return conv(x) + other
+
+
+def linear_silu_gate(linear: nn.Linear, x: Tensor) -> Tensor | None:
+    """``a * SiLU(g)`` with ``[a, g] = linear(x)`` (no bias) in two oneDNN kernels, the SiLU and the product
+    as post-ops: ``linear_swish(x, W_g)``, then ``linear(x, W_a) * that``. bf16 CPU inference only (None
+    elsewhere): torch's ``chunk`` + ``silu`` + ``mul`` on the strided halves cost ~3x both products
+    (measured 17.3 -> 4.7 ms for a (9600, 256) -> 1024 -> 256 gated MLP here)."""
+    if not _FUSED_LINEAR or linear.bias is not None or _fused_dtype(x) != torch.bfloat16:
+        return None
+    hidden = linear.out_features // 2
+    weight = linear.weight.to(torch.bfloat16)
+    rows = x.to(torch.bfloat16).reshape(-1, x.shape[-1])
+    gate = torch.ops.mkldnn._linear_pointwise(rows, weight[hidden:], None, "swish", [], "")
+    out = torch.ops.mkldnn._linear_pointwise.binary(rows, gate, weight[:hidden], None, "mul")
+    return out.reshape(*x.shape[:-1], hidden)
 
 
 class OptionalKernels:

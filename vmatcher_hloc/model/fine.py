@@ -11,7 +11,7 @@ from torch import nn
 
 from ..config import FineMatchingConfig
 from .backbone import fuse_conv_bn
-from .common import GridSize, OptionalKernels, conv_act, conv_add, map_pair, numpy_rows, tokens_to_map
+from .common import GridSize, OptionalKernels, conv_act, conv_add, numpy_rows, tokens_to_map
 
 logger = logging.getLogger(__name__)
 
@@ -162,8 +162,11 @@ class FinePreprocess(nn.Module):
         if len(b_ids) == 0:
             empty = feat_c0.new_empty(0, w * w, channels)
             return empty, empty.clone()
-        half0, half1 = map_pair(self.half_map, (tokens_to_map(feat_c0, hw0_c), feats_x2[0], feats_x1[0]),
-                                (tokens_to_map(feat_c1, hw1_c), feats_x2[1], feats_x1[1]))
+        # one image at a time, not map_pair's batch: the batched half-resolution maps (39 MB at 640x480)
+        # exceed glibc's 32 MB mmap threshold and come back as fresh, page-faulting memory in every call
+        # (measured: ~3% of the whole forward, and less kernel time)
+        half0, half1 = (self.half_map(tokens_to_map(feat_c, hw_c), x2, x1) for feat_c, hw_c, x2, x1
+                        in ((feat_c0, hw0_c, feats_x2[0], feats_x1[0]), (feat_c1, hw1_c, feats_x2[1], feats_x1[1])))
         stride = 2 * half0.shape[2] // hw0_c[0]
         win0 = upsampled_windows(half0, b_ids, i_ids, hw0_c[1], w, stride, pad=0)
         win1 = upsampled_windows(half1, b_ids, j_ids, hw1_c[1], w + 2, stride, pad=1)

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .common import GridSize, map_pair
+from .common import GridSize, linear_silu_gate, map_pair
 
 
 class GatedMLP(nn.Module):
@@ -17,6 +17,8 @@ class GatedMLP(nn.Module):
         self.fc2 = nn.Linear(hidden, d_model, bias=False)
 
     def forward_single(self, x: torch.Tensor) -> torch.Tensor:
+        if (hidden := linear_silu_gate(self.fc1, x)) is not None:
+            return self.fc2(hidden)
         a, gate = self.fc1(x).chunk(2, dim=-1)
         return self.fc2(a * F.silu(gate))
 
