@@ -9,7 +9,7 @@ seed: 66
 threads: 2
 precision: bf16
 channels_last: true
-convs_fp32: true      # bf16 conv backward is slow on CPU: convs fp32, Mamba/MLP/attention bf16
+convs_fp32: false     # bf16 convs too: fwd+bwd 3-5x faster than fp32 here (micro-step 3.1 -> 2.2 s); true keeps them fp32
 data:
   kind: homography
   sources: [../shared/data, "skimage:all"]

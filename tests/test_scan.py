@@ -142,6 +142,46 @@ def test_chunked_gradients_match_ref(case):
         assert rel_err(grads[1][k], grads[0][k]) < 1e-4, (k, rel_err(grads[1][k], grads[0][k]))
 
 
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+@pytest.mark.parametrize("case", ["lanes", "lanes_huge_decay", "lanes_tiny_decay"])
+@pytest.mark.parametrize("autocast", [False, True])
+def test_numba_training_kernels_match_chunked_gradients(case, autocast):
+    """The numba forward-with-states + backward kernels (CPU training) against the chunked autograd scan,
+    for every input's gradient; under bf16 autocast too (the scan itself stays fp32)."""
+    x = make_inputs(**CASES[case])
+    w = torch.randn(x["u"].shape, generator=torch.Generator().manual_seed(1))
+    outs, grads = [], []
+    for impl in ("chunked", "numba"):
+        leaves = {k: v.clone().requires_grad_() for k, v in x.items()}
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            y = scan.selective_scan(**leaves, impl=impl)
+        (y.float() * w).sum().backward()
+        outs.append(y.detach())
+        grads.append({k: t.grad for k, t in leaves.items()})
+    assert rel_err(outs[1], outs[0]) < 1e-5
+    for k in x:
+        assert torch.isfinite(grads[1][k]).all(), k
+        assert rel_err(grads[1][k], grads[0][k]) < 1e-4, (k, rel_err(grads[1][k], grads[0][k]))
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+def test_numba_training_kernel_failure_falls_back_to_chunked(monkeypatch, caplog):
+    _reset_numba_state(monkeypatch)
+    from vmatcher_hloc.model import _scan_numba
+
+    def broken(*a):
+        raise RuntimeError("Failed in nopython mode pipeline")
+
+    monkeypatch.setattr(_scan_numba, "scan_lanes_states", broken)
+    x = make_inputs(d=16)
+    u = x.pop("u").requires_grad_()
+    with caplog.at_level(logging.WARNING, logger=scan.__name__):
+        y = scan.selective_scan(u, **x, impl="numba")
+    y.sum().backward()
+    assert "numba kernel failed" in caplog.text and torch.isfinite(u.grad).all()
+    assert rel_err(y, scan.selective_scan_ref(u.detach(), **x)) < 1e-5
+
+
 def test_auto_uses_chunked_with_grad_then_grad_flows():
     x = make_inputs()
     u = x.pop("u").requires_grad_()
@@ -153,7 +193,7 @@ def test_auto_uses_chunked_with_grad_then_grad_flows():
 class Spy:
     def __init__(self, monkeypatch):
         self.calls = []
-        for name in ("_scan_cuda", "_scan_numba", "selective_scan_chunked", "selective_scan_ref"):
+        for name in ("_scan_cuda", "_scan_numba", "_scan_numba_grad", "selective_scan_chunked", "selective_scan_ref"):
             monkeypatch.setattr(scan, name, self._wrap(name, getattr(scan, name)))
 
     def _wrap(self, name, fn):
@@ -182,10 +222,14 @@ def test_auto_dispatch(monkeypatch):
     # CPU, no grad -> numba (or chunked when numba is missing)
     scan.selective_scan(**x)
     assert spy.calls[-1] == ("_scan_numba" if HAS_NUMBA else "selective_scan_chunked")
-    # CPU, gradients needed -> chunked; parameters that require grad under no_grad -> numba again
+    # CPU, gradients needed -> chunked when d is not a multiple of 16 (here 8), else the numba training
+    # kernels; parameters that require grad under no_grad -> numba's inference kernel again
     params = {**x, "D": x["D"].clone().requires_grad_()}
     scan.selective_scan(**params)
     assert spy.calls[-1] == "selective_scan_chunked"
+    wide = make_inputs(d=32, l=12)
+    scan.selective_scan(**{**wide, "D": wide["D"].requires_grad_()})
+    assert spy.calls[-1] == ("_scan_numba_grad" if HAS_NUMBA else "selective_scan_chunked")
     with torch.no_grad():
         scan.selective_scan(**params)
     assert spy.calls[-1] == ("_scan_numba" if HAS_NUMBA else "selective_scan_chunked")

@@ -1,4 +1,5 @@
-"""Numba CPU kernel of the selective scan (inference only). Imported lazily by ``scan.py``.
+"""Numba CPU kernels of the selective scan: inference, and training (a forward that keeps the states and
+the backward). Imported lazily by ``scan.py``.
 
 Importing this module requires numba; ``scan.py`` treats an ImportError (or a compile failure at the first
 call) as "numba unavailable" and falls back to the PyTorch path.
@@ -122,6 +123,134 @@ def scan_lanes(u, dt, A, Bt, Ct, D, out, r0, r1):
                     y[k] += cs * hs
             for k in range(LANES):
                 out[b, t, d0 + k] = y[k] + D[d0 + k] * x[k]
+
+
+@njit(nogil=True, fastmath=_FLAGS, cache=True, boundscheck=False)
+def scan_lanes_states(u, dt, A, Bt, Ct, out, hs, r0, r1):
+    """Training forward: ``scan_lanes`` without the D term, also keeping every state for the backward.
+
+    u, dt, out: (b, l, d) float32 (d a multiple of LANES); A: (d, n); Bt, Ct: (b, l, n);
+    hs: (b, l, n, d) float32, hs[b, t, s, c] = h_t[c, s]. Items as ``scan_lanes``.
+    """
+    nl, nd = u.shape[1], u.shape[2]
+    ns = A.shape[1]
+    blocks = nd // LANES
+    h = np.empty((ns, LANES), np.float32)
+    a = np.empty((ns, LANES), np.float32)
+    y = np.empty(LANES, np.float32)
+    dtx = np.empty(LANES, np.float32)
+    for i in range(r0, r1):
+        b = i // blocks
+        d0 = (i - b * blocks) * LANES
+        for s in range(ns):
+            for k in range(LANES):
+                a[s, k] = A[d0 + k, s]
+                h[s, k] = _F0
+        for t in range(nl):
+            dtt = dt[b, t, d0:d0 + LANES]
+            x = u[b, t, d0:d0 + LANES]
+            for k in range(LANES):
+                y[k] = _F0
+                dtx[k] = dtt[k] * x[k]
+            for s in range(ns):
+                bs = Bt[b, t, s]
+                cs = Ct[b, t, s]
+                state = hs[b, t, s, d0:d0 + LANES]
+                for k in range(LANES):
+                    hk = expf(max(dtt[k] * a[s, k], MIN_DECAY_EXPONENT)) * h[s, k] + dtx[k] * bs
+                    h[s, k] = hk
+                    state[k] = hk
+                    y[k] += cs * hk
+            for k in range(LANES):
+                out[b, t, d0 + k] = y[k]
+
+
+@njit(nogil=True, fastmath=_FLAGS, cache=True, boundscheck=False)
+def scan_lanes_backward(u, dt, A, Bt, Ct, hs, gy, ddt, du, dA, dB, dC, r0, r1):
+    """Gradients of y = scan_lanes_states(...) for batch elements [r0, r1) (one item per batch element, so
+    that the sums over channels into dB / dC have a single writer), from gy = dL/dy (b, l, d).
+
+    The adjoint g_t = dL/dh_t = C_t gy_t + a_{t+1} g_{t+1} (a_t = exp(dt_t A)) runs backwards in time:
+    dL/d(dt_t A) = g_t h_{t-1} a_t; dL/d(dt_t u_t) = sum_s g_t B_t; dB_t = sum_c g_t dt_t u_t;
+    dC_t = sum_c gy_t h_t. Outputs: ddt, du (b, l, d); dA (b, d, n) per batch element (summed by the
+    caller); dB, dC (b, l, n). Same formulas as the chunked PyTorch backward (the clamp of dt A at
+    MIN_DECAY_EXPONENT is not differentiated: there a_t = 4e-18 and the terms vanish).
+    """
+    nl, nd = u.shape[1], u.shape[2]
+    ns = A.shape[1]
+    blocks = nd // LANES
+    g = np.empty((ns, LANES), np.float32)
+    a = np.empty((ns, LANES), np.float32)
+    a_next = np.empty((ns, LANES), np.float32)
+    a_cur = np.empty((ns, LANES), np.float32)
+    acc_dt = np.empty(LANES, np.float32)
+    acc_x = np.empty(LANES, np.float32)
+    dtx = np.empty(LANES, np.float32)
+    tmp = np.empty(LANES, np.float32)
+    for b in range(r0, r1):
+        for t in range(nl):
+            for s in range(ns):
+                dB[b, t, s] = _F0
+                dC[b, t, s] = _F0
+        for blk in range(blocks):
+            d0 = blk * LANES
+            for s in range(ns):
+                for k in range(LANES):
+                    a[s, k] = A[d0 + k, s]
+                    g[s, k] = _F0
+                    a_next[s, k] = _F0
+                    dA[b, d0 + k, s] = _F0
+            for t in range(nl - 1, -1, -1):
+                dtt = dt[b, t, d0:d0 + LANES]
+                x = u[b, t, d0:d0 + LANES]
+                dy = gy[b, t, d0:d0 + LANES]
+                for k in range(LANES):
+                    acc_dt[k] = _F0
+                    acc_x[k] = _F0
+                    dtx[k] = dtt[k] * x[k]
+                for s in range(ns):
+                    bs = Bt[b, t, s]
+                    cs = Ct[b, t, s]
+                    state = hs[b, t, s, d0:d0 + LANES]
+                    for k in range(LANES):
+                        gk = a_next[s, k] * g[s, k] + cs * dy[k]
+                        g[s, k] = gk
+                        ak = expf(max(dtt[k] * a[s, k], MIN_DECAY_EXPONENT))
+                        a_cur[s, k] = ak
+                        acc_x[k] += gk * bs
+                        tmp[k] = dy[k] * state[k]
+                    total = _F0
+                    for k in range(LANES):
+                        total += tmp[k]
+                    dC[b, t, s] += total
+                    for k in range(LANES):
+                        tmp[k] = g[s, k] * dtx[k]
+                    total = _F0
+                    for k in range(LANES):
+                        total += tmp[k]
+                    dB[b, t, s] += total
+                    if t > 0:
+                        prev = hs[b, t - 1, s, d0:d0 + LANES]
+                        for k in range(LANES):
+                            z = g[s, k] * prev[k] * a_cur[s, k]
+                            acc_dt[k] += z * a[s, k]
+                            dA[b, d0 + k, s] += z * dtt[k]
+                for s in range(ns):
+                    for k in range(LANES):
+                        a_next[s, k] = a_cur[s, k]
+                for k in range(LANES):
+                    ddt[b, t, d0 + k] = acc_dt[k] + acc_x[k] * x[k]
+                    du[b, t, d0 + k] = acc_x[k] * dtt[k]
+
+
+def scan_with_states(u, dt, A, Bt, Ct, out, hs, threads: int) -> None:
+    """``scan_lanes_states`` over all (batch, channel block) items."""
+    run_split(scan_lanes_states, u.shape[0] * (u.shape[2] // LANES), threads, u, dt, A, Bt, Ct, out, hs)
+
+
+def scan_backward(u, dt, A, Bt, Ct, hs, gy, ddt, du, dA, dB, dC, threads: int) -> None:
+    """``scan_lanes_backward`` over the batch elements."""
+    run_split(scan_lanes_backward, u.shape[0], threads, u, dt, A, Bt, Ct, hs, gy, ddt, du, dA, dB, dC)
 
 
 def scan(u, dt, A, Bt, Ct, D, out, threads: int, time_major: bool = False) -> None:

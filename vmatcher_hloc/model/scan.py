@@ -7,15 +7,15 @@ All math runs in fp32 (fp64 when ``u`` is fp64, for gradcheck); y is returned in
 
 Implementations (``impl``):
 - ``"cuda"``: mamba_ssm's CUDA kernel (``selective_scan_fn``) for CUDA tensors, when importable.
-- ``"numba"``: a compiled CPU loop kernel (inference only), rows (batch, channel) split over
-  ``torch.get_num_threads()`` threads.
+- ``"numba"``: compiled CPU loop kernels, split over ``torch.get_num_threads()`` threads; with autograd
+  (fp32, channels a multiple of 16) a forward that keeps the states and a hand-written backward kernel.
 - ``"chunked"``: pure PyTorch, differentiable (hand-written backward), stable for any decay. The sequence is
   cut into ~sqrt(l) chunks; the recurrence runs step by step inside all chunks at once (vectorised over
   chunks), and chunk-end states are chained. Only decay factors exp(Δ A) <= 1 (A <= 0) and their products
   are formed, so nothing can overflow, unlike the cumsum closed form exp(S_t) Σ exp(-S_s) x_s, whose exp(-S)
   overflows on large decays unless the chunks shrink; precision is that of the sequential loop.
 - ``"ref"``: the plain sequential loop (mamba's ``selective_scan_ref`` semantics), for tests.
-- ``"auto"``: cuda when possible; else chunked when autograd needs gradients; else numba; else chunked.
+- ``"auto"``: cuda when possible; else numba (with or without autograd, where it applies); else chunked.
 """
 
 from __future__ import annotations
@@ -112,7 +112,7 @@ def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D:
     if impl == "auto":
         if cuda and _mamba_fn() is not None:
             impl = "cuda"
-        elif grad or cuda:
+        elif cuda or (grad and not _numba_grad_applies(u, A)):
             impl = "chunked"
         else:
             impl = "numba" if _NUMBA.get() is not None else "chunked"
@@ -125,10 +125,10 @@ def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D:
         _warn_once("mamba", "selective scan: mamba_ssm is not importable; using the PyTorch 'chunked' scan")
         impl = "chunked"
     if impl == "numba":
-        if cuda or grad:
-            raise ValueError("selective_scan: impl='numba' runs on CPU without autograd; use 'chunked' "
-                             "(or 'auto') for CUDA tensors or when gradients are needed")
-        out = _scan_numba(*args)
+        if cuda or (grad and not _numba_grad_applies(u, A)):
+            raise ValueError("selective_scan: impl='numba' runs on CPU, with autograd only for fp32/bf16 inputs "
+                             "with d a multiple of 16; use 'chunked' (or 'auto') otherwise")
+        out = _scan_numba_grad(*args) if grad else _scan_numba(*args)
         if out is not None:
             return out
         impl = "chunked"
@@ -172,7 +172,7 @@ def _scan_cuda(fn: Callable, u, delta, A, B, C, D, delta_bias, delta_softplus) -
 
 
 # ----------------------------------------------------------------------------------------------------------
-# numba (CPU inference)
+# numba (CPU)
 
 
 def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Optional[Tensor]:
@@ -202,6 +202,64 @@ def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Optional[Te
         if time_major:
             out = out.transpose(1, 2)  # (b, d, l) view; the caller concatenates it (a copy) anyway
     return out.to(u.dtype)
+
+
+def _numba_grad_applies(u: Tensor, A: Tensor) -> bool:
+    """The training kernels are float32 and vectorised over blocks of 16 channels."""
+    return u.dtype != torch.float64 and u.shape[1] % 16 == 0 and not u.is_cuda
+
+
+class _KernelFailed(RuntimeError):
+    pass
+
+
+def _arrays(*tensors: Tensor) -> list:
+    return [t.detach().numpy() for t in tensors]
+
+
+class _NumbaScan(torch.autograd.Function):
+    """y = Σ_s C_t h_t on time-major float32 tensors dt, u (b, l, d), A (d, n), Bt, Ct (b, l, n), by the numba
+    kernels: the forward keeps the states (b, l, n, d) for the backward kernel."""
+
+    @staticmethod
+    def forward(ctx, dt: Tensor, u: Tensor, A: Tensor, Bt: Tensor, Ct: Tensor) -> Tensor:
+        b, l, d = u.shape
+        out, hs = torch.empty(b, l, d), torch.empty(b, l, A.shape[1], d)
+        if not _NUMBA.run("scan_with_states", *_arrays(u, dt, A, Bt, Ct, out, hs), torch.get_num_threads()):
+            raise _KernelFailed
+        ctx.save_for_backward(dt, u, A, Bt, Ct, hs)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gy: Tensor):
+        dt, u, A, Bt, Ct, hs = ctx.saved_tensors
+        gy = gy.float().contiguous()
+        ddt, du, dB, dC = (torch.empty_like(t) for t in (dt, u, Bt, Ct))
+        dA = torch.empty(u.shape[0], *A.shape)
+        # the forward kernel compiled and ran, so a failure here is a bug to surface, not to fall back from
+        _NUMBA.get().scan_backward(*_arrays(u, dt, A, Bt, Ct, hs, gy, ddt, du, dA, dB, dC), torch.get_num_threads())
+        return ddt, du, dA.sum(0), dB, dC
+
+
+def _scan_numba_grad(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Tensor:
+    """Differentiable numba scan (CPU training): softplus, D and the layout changes are autograd ops, the
+    recurrence and its backward are the kernels. The chunked scan where numba is unavailable or fails."""
+    f32 = torch.float32
+    if _NUMBA.get() is not None:
+        with torch.autocast(u.device.type, enabled=False):
+            dt = _delta(delta.transpose(1, 2), delta_bias, delta_softplus, f32, channel_dim=-1).contiguous()
+            uf = u.transpose(1, 2).to(f32).contiguous()
+            try:
+                y = _NumbaScan.apply(dt, uf, A.to(f32).contiguous(), B.to(f32).transpose(1, 2).contiguous(),
+                                     C.to(f32).transpose(1, 2).contiguous()).transpose(1, 2)
+            except _KernelFailed:  # warned once by OptionalKernels, which stays disabled
+                y = None
+            if y is not None:
+                if D is not None:
+                    y = y + uf.transpose(1, 2) * D.to(f32)[:, None]
+                return y.to(u.dtype)
+    return selective_scan_chunked(u, delta, A, B, C, D, delta_bias, delta_softplus)
 
 
 # ----------------------------------------------------------------------------------------------------------

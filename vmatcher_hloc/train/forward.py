@@ -96,9 +96,10 @@ def _float(x):
 def convs_in_fp32(net) -> None:
     """Run the convolutional parts (backbone, fine preprocess) outside autocast.
 
-    On CPU, bf16 convolution *backward* is several times slower than fp32 (oneDNN), while bf16 linear
-    layers are ~4x faster than fp32; so under bf16 autocast the Mamba / MLP / attention blocks run in
-    bf16 and the convs in fp32. Idempotent.
+    An option for CPUs where oneDNN's bf16 convolution backward is slow. It is not on this project's
+    machine (torch 2.13, AMX, channels_last): bf16 conv forward + backward ran 3-5x faster than fp32 and a
+    whole VMatcher-T training micro-step 1.4x faster (3.1 -> 2.2 s), so the shipped config leaves convs under
+    autocast. Idempotent.
     """
     for module in (net.backbone, net.fine_preprocess):
         if getattr(module, "_convs_fp32", False):

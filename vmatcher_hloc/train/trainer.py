@@ -116,7 +116,7 @@ class TrainConfig:
     precision: str = "bf16"  # bf16 | fp16 | fp32 (autocast dtype; fp16 only on CUDA)
     channels_last: bool = True
     device: str = "cpu"
-    convs_fp32: bool = True  # under bf16 autocast on CPU: convs in fp32 (bf16 conv backward is slow)
+    convs_fp32: bool = False  # under bf16 autocast on CPU: convs in fp32 (for CPUs with a slow bf16 conv backward)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     loss: dict = field(default_factory=dict)  # LossConfig fields
