@@ -172,7 +172,7 @@ def test_numba_training_kernel_failure_falls_back_to_chunked(monkeypatch, caplog
     def broken(*a):
         raise RuntimeError("Failed in nopython mode pipeline")
 
-    monkeypatch.setattr(_scan_numba, "scan_lanes_states", broken)
+    monkeypatch.setattr(_scan_numba, "scan_lanes", broken)
     x = make_inputs(d=16)
     u = x.pop("u").requires_grad_()
     with caplog.at_level(logging.WARNING, logger=scan.__name__):

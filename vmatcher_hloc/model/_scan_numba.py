@@ -85,7 +85,7 @@ def scan_rows(u, dt, A, Bt, Ct, D, out, r0, r1):
 
 
 @njit(nogil=True, fastmath=_FLAGS, cache=True, boundscheck=False)
-def scan_lanes(u, dt, A, Bt, Ct, D, out, r0, r1):
+def scan_lanes(u, dt, A, Bt, Ct, D, out, hs, r0, r1):
     """``scan_rows`` on time-major data, vectorised over channels instead of states: each work item is a
     block of ``LANES`` channels of one batch element (item i -> b = i // (d / LANES)), for items [r0, r1).
 
@@ -93,7 +93,10 @@ def scan_lanes(u, dt, A, Bt, Ct, D, out, r0, r1):
     D: (d,). Per step the n states of LANES channels are LANES-wide vector FMAs with no horizontal sum
     (the state-vectorised kernel reduces 16 products to one output per step); ~10-15% faster than
     ``scan_rows`` with 256-bit vectors (measured at B=2, D=128, L=4800).
+    hs: (b, l, n, d) float32 receives every state (hs[b, t, s, c] = h_t[c, s]) for the training backward;
+    pass a (b, 0, n, d) array to keep none.
     """
+    keep = hs.shape[1] > 0
     nl, nd = u.shape[1], u.shape[2]
     ns = A.shape[1]
     blocks = nd // LANES
@@ -118,56 +121,19 @@ def scan_lanes(u, dt, A, Bt, Ct, D, out, r0, r1):
                 bs = Bt[b, t, s]
                 cs = Ct[b, t, s]
                 for k in range(LANES):
-                    hs = expf(max(dtt[k] * a[s, k], MIN_DECAY_EXPONENT)) * h[s, k] + dtx[k] * bs
-                    h[s, k] = hs
-                    y[k] += cs * hs
+                    hk = expf(max(dtt[k] * a[s, k], MIN_DECAY_EXPONENT)) * h[s, k] + dtx[k] * bs
+                    h[s, k] = hk
+                    y[k] += cs * hk
+                if keep:
+                    for k in range(LANES):
+                        hs[b, t, s, d0 + k] = h[s, k]
             for k in range(LANES):
                 out[b, t, d0 + k] = y[k] + D[d0 + k] * x[k]
 
 
 @njit(nogil=True, fastmath=_FLAGS, cache=True, boundscheck=False)
-def scan_lanes_states(u, dt, A, Bt, Ct, out, hs, r0, r1):
-    """Training forward: ``scan_lanes`` without the D term, also keeping every state for the backward.
-
-    u, dt, out: (b, l, d) float32 (d a multiple of LANES); A: (d, n); Bt, Ct: (b, l, n);
-    hs: (b, l, n, d) float32, hs[b, t, s, c] = h_t[c, s]. Items as ``scan_lanes``.
-    """
-    nl, nd = u.shape[1], u.shape[2]
-    ns = A.shape[1]
-    blocks = nd // LANES
-    h = np.empty((ns, LANES), np.float32)
-    a = np.empty((ns, LANES), np.float32)
-    y = np.empty(LANES, np.float32)
-    dtx = np.empty(LANES, np.float32)
-    for i in range(r0, r1):
-        b = i // blocks
-        d0 = (i - b * blocks) * LANES
-        for s in range(ns):
-            for k in range(LANES):
-                a[s, k] = A[d0 + k, s]
-                h[s, k] = _F0
-        for t in range(nl):
-            dtt = dt[b, t, d0:d0 + LANES]
-            x = u[b, t, d0:d0 + LANES]
-            for k in range(LANES):
-                y[k] = _F0
-                dtx[k] = dtt[k] * x[k]
-            for s in range(ns):
-                bs = Bt[b, t, s]
-                cs = Ct[b, t, s]
-                state = hs[b, t, s, d0:d0 + LANES]
-                for k in range(LANES):
-                    hk = expf(max(dtt[k] * a[s, k], MIN_DECAY_EXPONENT)) * h[s, k] + dtx[k] * bs
-                    h[s, k] = hk
-                    state[k] = hk
-                    y[k] += cs * hk
-            for k in range(LANES):
-                out[b, t, d0 + k] = y[k]
-
-
-@njit(nogil=True, fastmath=_FLAGS, cache=True, boundscheck=False)
 def scan_lanes_backward(u, dt, A, Bt, Ct, hs, gy, ddt, du, dA, dB, dC, r0, r1):
-    """Gradients of y = scan_lanes_states(...) for batch elements [r0, r1) (one item per batch element, so
+    """Gradients of y = scan_with_states(...) for batch elements [r0, r1) (one item per batch element, so
     that the sums over channels into dB / dC have a single writer), from gy = dL/dy (b, l, d).
 
     The adjoint g_t = dL/dh_t = C_t gy_t + a_{t+1} g_{t+1} (a_t = exp(dt_t A)) runs backwards in time:
@@ -244,8 +210,9 @@ def scan_lanes_backward(u, dt, A, Bt, Ct, hs, gy, ddt, du, dA, dB, dC, r0, r1):
 
 
 def scan_with_states(u, dt, A, Bt, Ct, out, hs, threads: int) -> None:
-    """``scan_lanes_states`` over all (batch, channel block) items."""
-    run_split(scan_lanes_states, u.shape[0] * (u.shape[2] // LANES), threads, u, dt, A, Bt, Ct, out, hs)
+    """Training forward: ``scan_lanes`` without the D term, keeping every state in hs (b, l, n, d)."""
+    zeros = np.zeros(u.shape[2], np.float32)
+    run_split(scan_lanes, u.shape[0] * (u.shape[2] // LANES), threads, u, dt, A, Bt, Ct, zeros, out, hs)
 
 
 def scan_backward(u, dt, A, Bt, Ct, hs, gy, ddt, du, dA, dB, dC, threads: int) -> None:
@@ -260,6 +227,7 @@ def scan(u, dt, A, Bt, Ct, D, out, threads: int, time_major: bool = False) -> No
     ``time_major=True``: they are (b, l, d) with d % LANES == 0 and ``scan_lanes`` runs per channel block.
     """
     if time_major:
-        run_split(scan_lanes, u.shape[0] * (u.shape[2] // LANES), threads, u, dt, A, Bt, Ct, D, out)
+        no_states = np.empty((u.shape[0], 0, A.shape[1], u.shape[2]), np.float32)
+        run_split(scan_lanes, u.shape[0] * (u.shape[2] // LANES), threads, u, dt, A, Bt, Ct, D, out, no_states)
     else:
         run_split(scan_rows, u.shape[0] * u.shape[1], threads, u, dt, A, Bt, Ct, D, out)
