@@ -195,3 +195,15 @@ def test_padded_inputs_run_the_stack_on_the_valid_region(tmp_path):
     two = torch.stack([batch["mask0"][0], torch.ones(8, 8, dtype=torch.bool)])
     with pytest.raises(ValueError, match="batch_size 1"):
         valid_region(two, "mask0")
+
+
+def test_config_numbers_yaml_reads_as_strings_are_coerced_and_bad_ones_named() -> None:
+    """YAML 1.1 reads 1e-4 (no dot) as a string: it must still set a float field; non-numbers name the key."""
+    from vmatcher_hloc.train.trainer import TrainConfigError, load_config
+
+    cfg = load_config(None, ["optim.lr=1e-4", "optim.total_steps=5e3", "optim.warmup_steps=10"])
+    assert cfg.optim.lr == 1e-4 and isinstance(cfg.optim.lr, float)
+    assert cfg.optim.total_steps == 5000 and isinstance(cfg.optim.total_steps, int)
+    for bad, key in (("optim.lr=fast", "optim.lr"), ("optim.total_steps=2.5", "optim.total_steps")):
+        with pytest.raises(TrainConfigError, match=key):
+            load_config(None, [bad])

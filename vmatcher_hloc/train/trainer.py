@@ -16,6 +16,7 @@ import math
 import os
 import signal
 import time
+import typing
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -130,6 +131,7 @@ class TrainConfig:
 
 def _build(cls, values: dict, where: str):
     known = {f.name: f for f in fields(cls)}
+    types = typing.get_type_hints(cls)
     unknown = set(values) - set(known)
     if unknown:
         raise TrainConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}; known: {', '.join(known)}")
@@ -140,8 +142,27 @@ def _build(cls, values: dict, where: str):
         elif name == "optim":
             value = _build(OptimConfig, value or {}, f"{where}.optim")
             value.betas = tuple(value.betas)
-        kwargs[name] = value
+        kwargs[name] = _coerce(value, types.get(name), f"{where}.{name}")
     return cls(**kwargs)
+
+
+def _coerce(value: Any, kind: Any, where: str) -> Any:
+    """Numbers that YAML leaves as strings (it reads ``1e-4`` without a dot as a string) -> the field's
+    type; a value that is not a number there is an error naming the key."""
+    if kind is float and isinstance(value, (str, int)) and not isinstance(value, bool):
+        try:
+            return float(value)
+        except ValueError:
+            raise TrainConfigError(f"{where}: expected a number, got {value!r}") from None
+    if kind is int and isinstance(value, (str, float)) and not isinstance(value, bool):
+        try:
+            number = float(value)
+        except ValueError:
+            number = math.nan
+        if not number.is_integer():
+            raise TrainConfigError(f"{where}: expected an integer, got {value!r}")
+        return int(number)
+    return value
 
 
 def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None) -> TrainConfig:
