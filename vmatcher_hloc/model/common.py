@@ -124,8 +124,9 @@ def conv_add(conv: nn.Conv2d, x: Tensor, other: Tensor) -> Tensor:
 def linear_silu_gate(linear: nn.Linear, x: Tensor) -> Tensor | None:
     """``a * SiLU(g)`` with ``[a, g] = linear(x)`` (no bias) in two oneDNN kernels, the SiLU and the product
     as post-ops: ``linear_swish(x, W_g)``, then ``linear(x, W_a) * that``. bf16 CPU inference only (None
-    elsewhere): torch's ``chunk`` + ``silu`` + ``mul`` on the strided halves cost ~3x both products
-    (measured 17.3 -> 4.7 ms for a (9600, 256) -> 1024 -> 256 gated MLP here)."""
+    elsewhere): torch's ``chunk`` + ``silu`` + ``mul`` on the strided halves are extra passes over the
+    hidden activations (a (9600, 256) -> 1024 -> 256 gated MLP: 17.3 -> 4.7 ms in a micro-benchmark here,
+    ~4-6% of the whole T forward)."""
     if not _FUSED_LINEAR or linear.bias is not None or _fused_dtype(x) != torch.bfloat16:
         return None
     hidden = linear.out_features // 2
