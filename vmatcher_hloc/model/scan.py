@@ -112,7 +112,7 @@ def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D:
     if impl == "auto":
         if cuda and _mamba_fn() is not None:
             impl = "cuda"
-        elif cuda or (grad and not _numba_grad_applies(u, A)):
+        elif cuda or (grad and not _numba_grad_applies(u)):
             impl = "chunked"
         else:
             impl = "numba" if _NUMBA.get() is not None else "chunked"
@@ -125,7 +125,7 @@ def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D:
         _warn_once("mamba", "selective scan: mamba_ssm is not importable; using the PyTorch 'chunked' scan")
         impl = "chunked"
     if impl == "numba":
-        if cuda or (grad and not _numba_grad_applies(u, A)):
+        if cuda or (grad and not _numba_grad_applies(u)):
             raise ValueError("selective_scan: impl='numba' runs on CPU, with autograd only for fp32/bf16 inputs "
                              "with d a multiple of 16; use 'chunked' (or 'auto') otherwise")
         out = _scan_numba_grad(*args) if grad else _scan_numba(*args)
@@ -175,6 +175,15 @@ def _scan_cuda(fn: Callable, u, delta, A, B, C, D, delta_bias, delta_softplus) -
 # numba (CPU)
 
 
+def _time_major_inputs(u, delta, A, B, C, delta_bias, delta_softplus) -> tuple[Tensor, ...]:
+    """float32 (dt after softplus, u) as (b, l, d), A (d, n), B, C as (b, l, n), contiguous, for the lanes
+    kernels (the Mamba mixer passes transposed views of time-major tensors: no copies then)."""
+    f32 = torch.float32
+    dt = _delta(delta.transpose(1, 2), delta_bias, delta_softplus, f32, channel_dim=-1).contiguous()
+    return (dt, u.transpose(1, 2).to(f32).contiguous(), A.to(f32).contiguous(),
+            B.to(f32).transpose(1, 2).contiguous(), C.to(f32).transpose(1, 2).contiguous())
+
+
 def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Optional[Tensor]:
     """numba kernel; None when numba is unavailable or fails (warned once, then never retried)."""
     mod = _NUMBA.get()
@@ -185,15 +194,14 @@ def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Optional[Te
         f32 = torch.float32
         # channel blocks of LANES need time-major (b, l, d) inputs; any other d takes the per-row kernel
         time_major = d % mod.LANES == 0
-        if time_major:  # (the Mamba mixer passes transposed views of time-major tensors: no copies then)
-            dt = _delta(delta.transpose(1, 2), delta_bias, delta_softplus, f32, channel_dim=-1).contiguous()
-            uf = u.transpose(1, 2).to(f32).contiguous()
+        if time_major:
+            dt, uf, Af, Bt, Ct = _time_major_inputs(u, delta, A, B, C, delta_bias, delta_softplus)
         else:
             dt = _delta(delta, delta_bias, delta_softplus, f32).contiguous()  # vectorised softplus in torch
             uf = u.to(f32).contiguous()
-        Bt = B.to(f32).transpose(1, 2).contiguous()  # (b, l, n): contiguous per time step
-        Ct = C.to(f32).transpose(1, 2).contiguous()
-        Af = A.to(f32).contiguous()
+            Bt = B.to(f32).transpose(1, 2).contiguous()  # (b, l, n): contiguous per time step
+            Ct = C.to(f32).transpose(1, 2).contiguous()
+            Af = A.to(f32).contiguous()
         Df = D.to(f32).contiguous() if D is not None else uf.new_zeros(d)
         out = torch.empty(uf.shape, dtype=f32)
         if not _NUMBA.run("scan", uf.numpy(), dt.numpy(), Af.numpy(), Bt.numpy(), Ct.numpy(), Df.numpy(),
@@ -204,7 +212,7 @@ def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Optional[Te
     return out.to(u.dtype)
 
 
-def _numba_grad_applies(u: Tensor, A: Tensor) -> bool:
+def _numba_grad_applies(u: Tensor) -> bool:
     """The training kernels are float32 and vectorised over blocks of 16 channels."""
     return u.dtype != torch.float64 and u.shape[1] % 16 == 0 and not u.is_cuda
 
@@ -245,19 +253,16 @@ class _NumbaScan(torch.autograd.Function):
 def _scan_numba_grad(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Tensor:
     """Differentiable numba scan (CPU training): softplus, D and the layout changes are autograd ops, the
     recurrence and its backward are the kernels. The chunked scan where numba is unavailable or fails."""
-    f32 = torch.float32
     if _NUMBA.get() is not None:
         with torch.autocast(u.device.type, enabled=False):
-            dt = _delta(delta.transpose(1, 2), delta_bias, delta_softplus, f32, channel_dim=-1).contiguous()
-            uf = u.transpose(1, 2).to(f32).contiguous()
+            dt, uf, Af, Bt, Ct = _time_major_inputs(u, delta, A, B, C, delta_bias, delta_softplus)
             try:
-                y = _NumbaScan.apply(dt, uf, A.to(f32).contiguous(), B.to(f32).transpose(1, 2).contiguous(),
-                                     C.to(f32).transpose(1, 2).contiguous()).transpose(1, 2)
+                y = _NumbaScan.apply(dt, uf, Af, Bt, Ct).transpose(1, 2)
             except _KernelFailed:  # warned once by OptionalKernels, which stays disabled
                 y = None
             if y is not None:
                 if D is not None:
-                    y = y + uf.transpose(1, 2) * D.to(f32)[:, None]
+                    y = y + uf.transpose(1, 2) * D.float()[:, None]
                 return y.to(u.dtype)
     return selective_scan_chunked(u, delta, A, B, C, D, delta_bias, delta_softplus)
 
