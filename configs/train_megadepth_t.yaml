@@ -7,7 +7,7 @@ model: vmatcher-t
 run_dir: runs/train_megadepth_t
 seed: 66
 threads: 2
-precision: bf16      # fp16 on CUDA (set device: cuda)
+precision: auto      # bf16 on a CPU with AVX512-BF16/AMX, else fp32; fp16 on CUDA (set device: cuda)
 channels_last: true
 data:
   kind: megadepth

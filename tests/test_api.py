@@ -124,6 +124,23 @@ def test_precision_resolution() -> None:
         resolve_precision("int8", cpu)
 
 
+@pytest.mark.parametrize("avx512_bf16, amx, expected", [(False, False, "fp32"), (True, False, "bf16"),
+                                                        (False, True, "bf16")])
+def test_auto_precision_needs_native_bf16(monkeypatch, avx512_bf16, amx, expected) -> None:
+    """oneDNN emulates bf16 on plain AVX-512 (its own support check says yes there): auto must pick fp32."""
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    assert resolve_precision("auto", torch.device("cpu")) == expected
+
+
+def test_explicit_bf16_on_emulating_cpu_warns(monkeypatch, caplog) -> None:
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    with caplog.at_level("WARNING"):
+        assert resolve_precision("bf16", torch.device("cpu")) == "bf16"
+    assert "no native bf16" in caplog.text
+
+
 def test_cli_match_pair(image_files, tmp_path, capsys) -> None:
     p0, p1 = image_files
     out_png, out_json = tmp_path / "m.png", tmp_path / "m.json"

@@ -171,6 +171,24 @@ def test_shipped_configs_parse_and_lr_schedule():
         load_config(None, ["optim.lrr=1"])
 
 
+def test_trainer_resolves_auto_precision_by_cpu(monkeypatch, tmp_path):
+    """precision 'auto': fp32 where bf16 would be emulated, bf16 with AMX; fp16 on the CPU is a named error."""
+    from vmatcher_hloc.train.trainer import Trainer, TrainConfigError, load_config
+
+    for k in range(2):
+        cv2.imwrite(str(tmp_path / f"im{k}.png"), _texture(seed=k))
+    overrides = [f"run_dir={tmp_path / 'run'}", "model_overrides={num_layers: 2}", f"data.sources=[{tmp_path}]",
+                 "data.holdout=[im1]", "data.val_pairs=1", "data.homography={size: [48, 48]}"]
+    assert load_config(None, overrides).precision == "auto"
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    assert Trainer(load_config(None, overrides)).cfg.precision == "fp32"
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
+    assert Trainer(load_config(None, overrides)).cfg.precision == "bf16"
+    with pytest.raises(TrainConfigError, match="precision: precision 'fp16' needs a CUDA device"):
+        Trainer(load_config(None, overrides + ["precision=fp16"]))
+
+
 def test_padded_inputs_run_the_stack_on_the_valid_region(tmp_path):
     """With padding masks the stack sees only the unpadded top-left region (reference): inside it the
     features equal the stack run on the cropped backbone tokens, outside they are zero."""

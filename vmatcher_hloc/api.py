@@ -20,11 +20,11 @@ from .config import PRESETS, get_config
 from .errors import CheckpointError
 from .images import ImageLike, load_grayscale, prepare, to_original
 from .model import VMatcher
+from .precision import PRECISIONS, cpu_has_fast_bf16, resolve_precision  # noqa: F401 (public)
 from .weights import resolve_weights
 
 logger = logging.getLogger(__name__)
 
-PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
@@ -32,27 +32,6 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
     if str(device) == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(device)
-
-
-def cpu_has_fast_bf16() -> bool:
-    """True when oneDNN can run bf16 natively (AVX512-BF16 or AMX), where bf16 autocast pays off."""
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
-
-
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """'auto' -> bf16 on a CPU with native bf16, fp16 on CUDA, else fp32; validates explicit choices."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-    if precision == "auto":
-        if device.type == "cuda":
-            return "fp16"
-        return "bf16" if device.type == "cpu" and cpu_has_fast_bf16() else "fp32"
-    if precision == "fp16" and device.type != "cuda":
-        raise ValueError("precision 'fp16' needs a CUDA device; use 'bf16' or 'fp32' on the CPU")
-    return precision
 
 
 def channels_last_pays(device: torch.device, precision: str) -> torch.memory_format:

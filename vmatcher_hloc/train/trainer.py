@@ -27,6 +27,7 @@ from torch.utils.data import default_collate
 
 from ..config import get_config
 from ..errors import VMatcherError
+from ..precision import resolve_precision
 from .datasets import HomographyConfig, HomographyDataset, load_sources
 from .evaluation import corner_error, estimate_homography, pose_auc
 from .forward import convs_in_fp32, training_forward
@@ -114,7 +115,7 @@ class TrainConfig:
     run_dir: str = "runs/train"
     seed: int = 66
     threads: int = 2
-    precision: str = "bf16"  # bf16 | fp16 | fp32 (autocast dtype; fp16 only on CUDA)
+    precision: str = "auto"  # auto | bf16 | fp16 | fp32 (autocast dtype; auto: bf16 on a CPU with native bf16)
     channels_last: bool = True
     device: str = "cpu"
     convs_fp32: bool = False  # under bf16 autocast on CPU: convs in fp32 (for CPUs with a slow bf16 conv backward)
@@ -246,6 +247,11 @@ def validate(net, dataset: HomographyDataset, cfg: TrainConfig, method: str = "p
 
 class Trainer:
     def __init__(self, cfg: TrainConfig, config_path: str | None = None):
+        try:
+            cfg.precision = resolve_precision(cfg.precision, torch.device(cfg.device))
+        except ValueError as e:
+            raise TrainConfigError(f"precision: {e}") from None
+        logger.info("training in %s on %s", cfg.precision, cfg.device)
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
