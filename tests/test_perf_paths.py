@@ -142,6 +142,28 @@ def test_bf16_window_kernel_is_bitwise_up2(size: int, pad: int) -> None:
 
 
 @pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+@pytest.mark.parametrize("size,pad", [(8, 0), (10, 1)])
+def test_fp32_window_kernel_equals_up2_to_rounding(size: int, pad: int) -> None:
+    """fp32 inference windows come from the numba kernel too: windows of the full up2 map to 1-2 ulp
+    (torch's vectorised sum order differs), borders and zero padding exact, for any thread split."""
+    from vmatcher_hloc.model import fine
+
+    g = torch.Generator().manual_seed(4)
+    half = torch.randn(2, 64, 24, 40, generator=g).contiguous(memory_format=torch.channels_last)
+    cells = torch.randint(0, 60, (150,), generator=g)
+    b = torch.randint(0, 2, (150,), generator=g)
+    ref = gather_windows(_up2(half), b, cells, 10, size, 8, pad)
+    with torch.inference_mode():
+        assert fine._windows_kernel(half, b, torch.stack([cells // 10, cells % 10]), size, 8, pad) is not None
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            new = upsampled_windows(half, b, cells, 10, size, 8, pad)
+            torch.testing.assert_close(new, ref, rtol=0, atol=1e-6)
+            assert torch.equal(new == 0, ref == 0)
+    torch.set_num_threads(2)
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
 def test_bf16_window_kernel_failure_falls_back(monkeypatch, caplog) -> None:
     from vmatcher_hloc.model import _fine_numba, fine
 
@@ -189,6 +211,14 @@ def test_stage1_kernel_matches_torch_dual_softmax_up_to_near_ties() -> None:
         finally:
             fine._NUMBA.run = original
     assert calls.count("dual_softmax_argmax") == math.ceil(len(win0) / matching.block) and idx.shape == (700,)
+    with torch.inference_mode():  # fp32 inference takes it too
+        calls.clear()
+        fine._NUMBA.run = lambda name, *a, **k: (calls.append(name), original(name, *a, **k))[1]
+        try:
+            idx, _ = matching._stage1_blocks(win0, win1)
+        finally:
+            fine._NUMBA.run = original
+    assert calls.count("dual_softmax_argmax") == math.ceil(len(win0) / matching.block) and torch.equal(idx, new)
 
 
 @pytest.mark.parametrize("size,pad", [(8, 0), (10, 1)])
@@ -273,6 +303,25 @@ def test_fused_gated_mlp_matches_fp32_at_least_as_well_as_plain_bf16() -> None:
         assert linear_silu_gate(mlp.fc1, x) is None
         mlp.forward_single(x).float().sum().backward()
     assert mlp.fc1.weight.grad is not None
+
+
+def test_gated_mlp_split_weights_equal_the_reference_chunks() -> None:
+    """fc1 as two weight halves (inference in place, training out of place) = fc1 then chunk (spec §5.6)."""
+    from vmatcher_hloc.model.mlp import GatedMLP
+
+    torch.manual_seed(1)
+    mlp = GatedMLP()
+    x = torch.randn(2, 300, 256, requires_grad=True)
+    a, gate = mlp.fc1(x).chunk(2, dim=-1)
+    ref = mlp.fc2(a * F.silu(gate))
+    g_ref = torch.autograd.grad(ref.square().sum(), [x, mlp.fc1.weight])
+    out = mlp.forward_single(x)
+    g_out = torch.autograd.grad(out.square().sum(), [x, mlp.fc1.weight])
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+    for g, r in zip(g_out, g_ref):
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5)
+    with torch.no_grad():
+        torch.testing.assert_close(mlp.forward_single(x), ref, rtol=1e-5, atol=1e-6)
 
 
 def build_block(kind: str) -> Block:

@@ -1,4 +1,5 @@
-"""numba CPU kernel of the fine windows in bf16 (inference only). Imported lazily by ``fine.py``, which
+"""numba CPU kernels of the fine stage (inference only): the fine windows (bf16 and float32) and the
+stage-1 dual-softmax argmax. Imported lazily by ``fine.py``, which
 falls back to the PyTorch path when numba is missing or the kernel fails."""
 
 from __future__ import annotations
@@ -32,6 +33,30 @@ def bilinear_windows_bf16(x, b_ids, row_ids, row_w, col_ids, col_w, out, m0, m1)
                     v = (w00 * bf16_to_f32(x[b, r0, c0, ch]) + w01 * bf16_to_f32(x[b, r0, c1, ch])
                          + w10 * bf16_to_f32(x[b, r1, c0, ch]) + w11 * bf16_to_f32(x[b, r1, c1, ch]))
                     out[m, k, k2, ch] = f32_to_bf16(v)
+
+
+@njit(nogil=True, cache=True, boundscheck=False)
+def bilinear_windows_f32(x, b_ids, row_ids, row_w, col_ids, col_w, out, m0, m1):
+    """:func:`bilinear_windows_bf16` for float32 maps, with the same weight products and sum order."""
+    size = row_ids.shape[1]
+    channels = x.shape[3]
+    for m in range(m0, m1):
+        b = b_ids[m]
+        for k in range(size):
+            r0, r1 = row_ids[m, k, 0], row_ids[m, k, 1]
+            u0, u1 = row_w[m, k, 0], row_w[m, k, 1]
+            for k2 in range(size):
+                c0, c1 = col_ids[m, k2, 0], col_ids[m, k2, 1]
+                v0, v1 = col_w[m, k2, 0], col_w[m, k2, 1]
+                w00, w01, w10, w11 = u0 * v0, u0 * v1, u1 * v0, u1 * v1
+                for ch in range(channels):
+                    out[m, k, k2, ch] = (w00 * x[b, r0, c0, ch] + w01 * x[b, r0, c1, ch]
+                                         + w10 * x[b, r1, c0, ch] + w11 * x[b, r1, c1, ch])
+
+
+def windows_f32(x: np.ndarray, b_ids: np.ndarray, row_ids: np.ndarray, row_w: np.ndarray,
+                col_ids: np.ndarray, col_w: np.ndarray, out: np.ndarray, threads: int) -> None:
+    run_split(bilinear_windows_f32, len(b_ids), threads, x, b_ids, row_ids, row_w, col_ids, col_w, out)
 
 
 def windows_bf16(x: np.ndarray, b_ids: np.ndarray, row_ids: np.ndarray, row_w: np.ndarray,

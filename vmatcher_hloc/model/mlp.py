@@ -19,8 +19,13 @@ class GatedMLP(nn.Module):
     def forward_single(self, x: torch.Tensor) -> torch.Tensor:
         if (hidden := linear_silu_gate(self.fc1, x)) is not None:
             return self.fc2(hidden)
-        a, gate = self.fc1(x).chunk(2, dim=-1)
-        return self.fc2(a * F.silu(gate))
+        # fc1 as its two row halves (contiguous weight views): the chunks of one (N, 2 * hidden) output
+        # would be strided, and silu / mul over them ~2x slower (fp32 MLP 80 -> 46 ms at 9600 tokens here)
+        w_a, w_gate = self.fc1.weight.chunk(2, dim=0)
+        if torch.is_grad_enabled():
+            return self.fc2(F.linear(x, w_a) * F.silu(F.linear(x, w_gate)))
+        hidden = F.silu(F.linear(x, w_gate), inplace=True)
+        return self.fc2(hidden.mul_(F.linear(x, w_a)))
 
     def forward(self, x0: torch.Tensor, x1: torch.Tensor, hw0: GridSize, hw1: GridSize):
         return map_pair(self.forward_single, x0, x1)
