@@ -122,34 +122,16 @@ HAS_NUMBA = importlib.util.find_spec("numba") is not None
 
 
 @pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
 @pytest.mark.parametrize("size,pad", [(8, 0), (10, 1)])
-def test_bf16_window_kernel_is_bitwise_up2(size: int, pad: int) -> None:
-    """bf16 inference windows come from the numba kernel; they equal windows of the full up2 map bit for
-    bit, borders and padding included, for any thread split."""
+def test_window_kernel_equals_up2(size: int, pad: int, dtype: torch.dtype) -> None:
+    """Inference windows come from the numba kernel; they equal windows of the full up2 map, borders and
+    zero padding included, for any thread split: bf16 bit for bit, float32 to 1-2 ulp (torch's vectorised
+    sum order differs)."""
     from vmatcher_hloc.model import fine
 
     g = torch.Generator().manual_seed(3)
-    half = torch.randn(2, 64, 24, 40, generator=g).bfloat16().contiguous(memory_format=torch.channels_last)
-    cells = torch.randint(0, 60, (150,), generator=g)
-    b = torch.randint(0, 2, (150,), generator=g)
-    ref = gather_windows(_up2(half), b, cells, 10, size, 8, pad)
-    with torch.inference_mode():
-        assert fine._windows_kernel(half, b, torch.stack([cells // 10, cells % 10]), size, 8, pad) is not None
-        for threads in (1, 2, 3):
-            torch.set_num_threads(threads)
-            assert torch.equal(upsampled_windows(half, b, cells, 10, size, 8, pad), ref)
-    torch.set_num_threads(2)
-
-
-@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
-@pytest.mark.parametrize("size,pad", [(8, 0), (10, 1)])
-def test_fp32_window_kernel_equals_up2_to_rounding(size: int, pad: int) -> None:
-    """fp32 inference windows come from the numba kernel too: windows of the full up2 map to 1-2 ulp
-    (torch's vectorised sum order differs), borders and zero padding exact, for any thread split."""
-    from vmatcher_hloc.model import fine
-
-    g = torch.Generator().manual_seed(4)
-    half = torch.randn(2, 64, 24, 40, generator=g).contiguous(memory_format=torch.channels_last)
+    half = torch.randn(2, 64, 24, 40, generator=g).to(dtype).contiguous(memory_format=torch.channels_last)
     cells = torch.randint(0, 60, (150,), generator=g)
     b = torch.randint(0, 2, (150,), generator=g)
     ref = gather_windows(_up2(half), b, cells, 10, size, 8, pad)
@@ -158,8 +140,8 @@ def test_fp32_window_kernel_equals_up2_to_rounding(size: int, pad: int) -> None:
         for threads in (1, 2, 3):
             torch.set_num_threads(threads)
             new = upsampled_windows(half, b, cells, 10, size, 8, pad)
-            torch.testing.assert_close(new, ref, rtol=0, atol=1e-6)
-            assert torch.equal(new == 0, ref == 0)
+            assert new.dtype == dtype and torch.equal(new == 0, ref == 0)
+            torch.testing.assert_close(new, ref, rtol=0, atol=0 if dtype == torch.bfloat16 else 1e-6)
     torch.set_num_threads(2)
 
 
@@ -173,7 +155,7 @@ def test_bf16_window_kernel_failure_falls_back(monkeypatch, caplog) -> None:
     def broken(*args):
         raise RuntimeError("Failed in nopython mode pipeline\nmore")
 
-    monkeypatch.setattr(_fine_numba, "windows_bf16", broken)
+    monkeypatch.setattr(_fine_numba, "windows", broken)
     half = torch.randn(1, 64, 12, 16).bfloat16().contiguous(memory_format=torch.channels_last)
     cells, b = torch.arange(12), torch.zeros(12, dtype=torch.long)
     with torch.inference_mode(), caplog.at_level("WARNING"):

@@ -7,17 +7,18 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._numba_util import bf16_to_f32, f32_to_bf16, run_split
+from ._numba_util import load_f32, run_split, store_f32
 from ._scan_numba import expf
 
 
 @njit(nogil=True, cache=True, boundscheck=False)
-def bilinear_windows_bf16(x, b_ids, row_ids, row_w, col_ids, col_w, out, m0, m1):
+def bilinear_windows(x, b_ids, row_ids, row_w, col_ids, col_w, out, m0, m1):
     """out[m, k, k2] = sum over the 2 x 2 source pixels of row_w[m, k, a] col_w[m, k2, c] x[b, row, col]:
     the windows of a bilinear up2 of ``x`` taken at given full-resolution rows / columns, for matches
-    [m0, m1). x: (B, H, W, C) bf16 bits; row_ids / col_ids: (M, S, 2) source indices; row_w / col_w:
-    (M, S, 2) float32 weights (0 for pixels in the zero padding); out: (M, S, S, C) bf16 bits.
-    Accumulates in float32 and rounds once, as torch's bf16 up2 does."""
+    [m0, m1). x: (B, H, W, C) float32, or bf16 bits; row_ids / col_ids: (M, S, 2) source indices; row_w /
+    col_w: (M, S, 2) float32 weights (0 for pixels in the zero padding); out: (M, S, S, C), x's type.
+    Accumulates in float32 and rounds once, as torch's bf16 up2 does (bit for bit there; float32: 1-2 ulp
+    from torch, whose vectorised sum order differs)."""
     size = row_ids.shape[1]
     channels = x.shape[3]
     for m in range(m0, m1):
@@ -30,38 +31,14 @@ def bilinear_windows_bf16(x, b_ids, row_ids, row_w, col_ids, col_w, out, m0, m1)
                 v0, v1 = col_w[m, k2, 0], col_w[m, k2, 1]
                 w00, w01, w10, w11 = u0 * v0, u0 * v1, u1 * v0, u1 * v1
                 for ch in range(channels):  # contiguous channels: vectorised
-                    v = (w00 * bf16_to_f32(x[b, r0, c0, ch]) + w01 * bf16_to_f32(x[b, r0, c1, ch])
-                         + w10 * bf16_to_f32(x[b, r1, c0, ch]) + w11 * bf16_to_f32(x[b, r1, c1, ch]))
-                    out[m, k, k2, ch] = f32_to_bf16(v)
+                    v = (w00 * load_f32(x[b, r0, c0, ch]) + w01 * load_f32(x[b, r0, c1, ch])
+                         + w10 * load_f32(x[b, r1, c0, ch]) + w11 * load_f32(x[b, r1, c1, ch]))
+                    store_f32(out, (m, k, k2, ch), v)
 
 
-@njit(nogil=True, cache=True, boundscheck=False)
-def bilinear_windows_f32(x, b_ids, row_ids, row_w, col_ids, col_w, out, m0, m1):
-    """:func:`bilinear_windows_bf16` for float32 maps, with the same weight products and sum order."""
-    size = row_ids.shape[1]
-    channels = x.shape[3]
-    for m in range(m0, m1):
-        b = b_ids[m]
-        for k in range(size):
-            r0, r1 = row_ids[m, k, 0], row_ids[m, k, 1]
-            u0, u1 = row_w[m, k, 0], row_w[m, k, 1]
-            for k2 in range(size):
-                c0, c1 = col_ids[m, k2, 0], col_ids[m, k2, 1]
-                v0, v1 = col_w[m, k2, 0], col_w[m, k2, 1]
-                w00, w01, w10, w11 = u0 * v0, u0 * v1, u1 * v0, u1 * v1
-                for ch in range(channels):
-                    out[m, k, k2, ch] = (w00 * x[b, r0, c0, ch] + w01 * x[b, r0, c1, ch]
-                                         + w10 * x[b, r1, c0, ch] + w11 * x[b, r1, c1, ch])
-
-
-def windows_f32(x: np.ndarray, b_ids: np.ndarray, row_ids: np.ndarray, row_w: np.ndarray,
-                col_ids: np.ndarray, col_w: np.ndarray, out: np.ndarray, threads: int) -> None:
-    run_split(bilinear_windows_f32, len(b_ids), threads, x, b_ids, row_ids, row_w, col_ids, col_w, out)
-
-
-def windows_bf16(x: np.ndarray, b_ids: np.ndarray, row_ids: np.ndarray, row_w: np.ndarray,
-                 col_ids: np.ndarray, col_w: np.ndarray, out: np.ndarray, threads: int) -> None:
-    run_split(bilinear_windows_bf16, len(b_ids), threads, x, b_ids, row_ids, row_w, col_ids, col_w, out)
+def windows(x: np.ndarray, b_ids: np.ndarray, row_ids: np.ndarray, row_w: np.ndarray,
+            col_ids: np.ndarray, col_w: np.ndarray, out: np.ndarray, threads: int) -> None:
+    run_split(bilinear_windows, len(b_ids), threads, x, b_ids, row_ids, row_w, col_ids, col_w, out)
 
 
 @njit(nogil=True, cache=True, boundscheck=False)

@@ -16,7 +16,7 @@ from typing import Any, Callable
 import numpy as np
 from llvmlite import ir
 from numba import njit, types
-from numba.extending import intrinsic
+from numba.extending import intrinsic, overload
 
 
 @intrinsic
@@ -52,6 +52,35 @@ def f32_to_bf16(x):
     """float32 -> bf16 bits, rounded to nearest even as torch rounds."""
     u = f32_as_u32(x)
     return np.uint16((u + np.uint32(0x7FFF) + ((u >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
+
+def load_f32(value):  # noqa: ARG001 (numba overload below)
+    """An element of a float32 array, or of a bf16 array held as uint16 bits, as float32 (in kernels)."""
+    raise NotImplementedError("numba kernels only")
+
+
+@overload(load_f32, inline="always")
+def _load_f32(value):
+    if isinstance(value, types.Integer):
+        return lambda value: bf16_to_f32(value)
+    return lambda value: value
+
+
+def store_f32(array, index, value):  # noqa: ARG001 (numba overload below)
+    """``array[index] = value`` for a float32 array, or rounded to bf16 for a uint16 (bf16 bits) array."""
+    raise NotImplementedError("numba kernels only")
+
+
+@overload(store_f32, inline="always")
+def _store_f32(array, index, value):
+    if isinstance(array.dtype, types.Integer):
+        def store(array, index, value):
+            array[index] = f32_to_bf16(value)
+        return store
+
+    def store_plain(array, index, value):
+        array[index] = value
+    return store_plain
+
 
 _pool: list = [None, 0]  # [executor, its worker count]
 

@@ -64,9 +64,6 @@ def _source_pixels(first: torch.Tensor, size: int, length: int) -> tuple[torch.T
     return ids, weights
 
 
-_WINDOW_KERNELS = {torch.bfloat16: "windows_bf16", torch.float32: "windows_f32"}
-
-
 def _windows_kernel(half: torch.Tensor, b_ids: torch.Tensor, cells: torch.Tensor, size: int, stride: int,
                     pad: int) -> torch.Tensor | None:
     """:func:`upsampled_windows` by a numba kernel (bf16 or float32 CPU inference), or None where none applies.
@@ -74,15 +71,14 @@ def _windows_kernel(half: torch.Tensor, b_ids: torch.Tensor, cells: torch.Tensor
     bf16: bit for bit torch's up2; float32: within 1-2 ulp of it (torch's vectorised sum order differs).
     The PyTorch path gathers the patches as one (1, M * C, 6, 6) image, whose up2 is slow in float32
     (~190 ms per image at 640x480 here), plus two copies of the windows."""
-    kernel = _WINDOW_KERNELS.get(half.dtype)
-    if kernel is None or half.device.type != "cpu" or torch.is_grad_enabled() or not _NUMBA.get():
+    if half.dtype not in (torch.bfloat16, torch.float32) or half.device.type != "cpu" or torch.is_grad_enabled() or not _NUMBA.get():
         return None
     _, channels, height, width = half.shape
     rows, row_w = _source_pixels(cells[0] * stride - pad, size, height)
     cols, col_w = _source_pixels(cells[1] * stride - pad, size, width)
     nhwc = half.permute(0, 2, 3, 1).contiguous()  # a view for a channels-last map
     out = torch.empty(len(b_ids), size, size, channels, dtype=half.dtype)
-    if not _NUMBA.run(kernel, numpy_rows(nhwc).reshape(nhwc.shape), b_ids.numpy(), rows.numpy(), row_w.numpy(),
+    if not _NUMBA.run("windows", numpy_rows(nhwc).reshape(nhwc.shape), b_ids.numpy(), rows.numpy(), row_w.numpy(),
                       cols.numpy(), col_w.numpy(), numpy_rows(out).reshape(out.shape), torch.get_num_threads()):
         return None
     return out.reshape(len(b_ids), size * size, channels)
