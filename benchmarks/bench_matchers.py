@@ -196,7 +196,10 @@ def machine() -> str:
         model, amx = platform.processor(), "?"
     import torch
 
-    return (f"{model}, {os.cpu_count()} cores, {amx}, torch {torch.__version__}, "
+    from vmatcher_hloc.precision import cpu_has_fast_bf16
+
+    native = "native bf16" if cpu_has_fast_bf16() else "no native bf16: the bf16 rows are emulated by oneDNN"
+    return (f"{model}, {os.cpu_count()} cores, {amx}, {native}, torch {torch.__version__}, "
             f"load average before the run {os.getloadavg()[0]:.2f}")
 
 
