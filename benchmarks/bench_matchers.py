@@ -16,6 +16,11 @@ most fine-stage work). Example (the README table):
         python benchmarks/bench_matchers.py --size 640x480 --runs 5
     python benchmarks/bench_matchers.py --size 1184x888 --runs 3 --configs vmatcher-t-opt-bf16 vmatcher-b-opt-bf16
     python benchmarks/bench_matchers.py --fidelity --weights vmatcher_hloc/weights/vmatcher-t_homography.pt
+
+On a GPU (fp16 autocast; mamba_ssm's kernels when installed), 640x480 and 1184 px:
+
+    python benchmarks/bench_matchers.py --device cuda --runs 10 --warmup 3
+    python benchmarks/bench_matchers.py --device cuda --size 1184x888 --runs 10 --warmup 3
 """
 
 from __future__ import annotations
@@ -47,6 +52,10 @@ PAIRS = {  # (folder, two files) per aspect ratio; the first that exists is used
 }
 VMATCHER = [f"vmatcher-{m}-{mode}-{p}" for m in ("t", "b") for mode in ("full", "opt") for p in ("fp32", "bf16")]
 PEERS = ["loftr-fp32", "loftr-bf16", "eloftr-fp32", "eloftr-bf16"]
+# --device cuda (the prepared GPU run of issue 5): fp16 autocast, T/B x full/Opt against ELoFTR
+GPU_CONFIGS = ([f"vmatcher-{m}-{mode}-fp16" for m in ("t", "b") for mode in ("full", "opt")]
+               + ["vmatcher-t-opt-fp32", "eloftr-fp32", "eloftr-fp16", "loftr-fp16"])
+DTYPES = {"fp32": None, "bf16": "bfloat16", "fp16": "float16"}
 
 
 def load_pair(width: int, height: int, pair: str) -> tuple[np.ndarray, np.ndarray]:
@@ -70,8 +79,8 @@ def load_pair(width: int, height: int, pair: str) -> tuple[np.ndarray, np.ndarra
     return out[0], out[1], source
 
 
-def build(config: str, weights: str | None):
-    """-> (callable(image0, image1) -> number of matches, description)."""
+def build(config: str, weights: str | None, device: str = "cpu"):
+    """-> (callable(image0, image1) -> number of matches, description); inputs live on ``device``."""
     import torch
 
     torch.manual_seed(0)  # the same random weights in every run
@@ -89,15 +98,16 @@ def build(config: str, weights: str | None):
         overrides = {} if thr is None else {"thr": thr}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            matcher = load_model(name, weights=weights, device="cpu", precision=precision, opt=opt, **overrides)
+            matcher = load_model(name, weights=weights, device=device, precision=precision, opt=opt, **overrides)
 
         def run(a, b):
             return len(matcher.match_tensors(a, b)["scores"])
 
         return run, f"weights={matcher.weights}, thr={'default' if thr is None else thr}"
 
-    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
-    fmt = torch.channels_last if precision == "bf16" else torch.contiguous_format
+    dtype = getattr(torch, DTYPES[precision]) if DTYPES[precision] else None
+    autocast = torch.autocast(device, dtype=dtype or torch.float32, enabled=dtype is not None)
+    fmt = torch.channels_last if precision == "bf16" and device == "cpu" else torch.contiguous_format
     if family == "loftr":
         import copy
 
@@ -106,7 +116,7 @@ def build(config: str, weights: str | None):
 
         cfg = copy.deepcopy(default_cfg)
         cfg["match_coarse"]["thr"] = 0.0
-        net = LoFTR(pretrained=None, config=cfg).eval().to(memory_format=fmt)
+        net = LoFTR(pretrained=None, config=cfg).eval().to(device, memory_format=fmt)
 
         def run(a, b):
             with torch.inference_mode(), autocast:
@@ -118,7 +128,7 @@ def build(config: str, weights: str | None):
         from transformers import EfficientLoFTRConfig, EfficientLoFTRForKeypointMatching
 
         net = EfficientLoFTRForKeypointMatching(EfficientLoFTRConfig(coarse_matching_threshold=0.0))
-        net = net.eval().to(memory_format=fmt)
+        net = net.eval().to(device, memory_format=fmt)
 
         def run(a, b):
             pixels = torch.stack([a, b], 1).expand(-1, -1, 3, -1, -1)  # (1, 2, 3, H, W)
@@ -130,26 +140,37 @@ def build(config: str, weights: str | None):
     raise ValueError(f"unknown configuration {config!r}")
 
 
-def worker(conn, config: str, weights: str | None, threads: int, image0, image1) -> None:
+def worker(conn, config: str, weights: str | None, threads: int, image0, image1, device: str = "cpu") -> None:
     """Build ``config``; then on "run" match the pair once and answer (seconds, matches), on "stop" answer
-    the peak RSS in MB. Failures are answered as ("error", message)."""
+    the peak RSS in MB (on CUDA: the peak of allocated GPU memory). Failures are answered as ("error", message)."""
     import torch
 
     torch.set_num_threads(threads)
+    cuda = device.startswith("cuda")
+
+    def peak_mb() -> float:
+        if cuda:
+            return torch.cuda.max_memory_allocated() / 2**20
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
     try:
-        run, desc = build(config, weights)
-        a, b = (torch.from_numpy(x)[None, None] for x in (image0, image1))
+        run, desc = build(config, weights, device)
+        a, b = (torch.from_numpy(x)[None, None].to(device) for x in (image0, image1))
     except Exception as err:  # noqa: BLE001 (reported by the parent)
         conn.send(("error", f"{type(err).__name__}: {err}"))
         return
-    conn.send(("ready", desc, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+    conn.send(("ready", desc, peak_mb()))
     while True:
         if conn.recv() == "stop":
-            conn.send(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+            conn.send(peak_mb())
             return
         try:
+            if cuda:
+                torch.cuda.synchronize()
             start = time.perf_counter()
             n = run(a, b)
+            if cuda:
+                torch.cuda.synchronize()
             conn.send((time.perf_counter() - start, n))
         except Exception as err:  # noqa: BLE001
             conn.send(("error", f"{type(err).__name__}: {str(err).splitlines()[0]}"))
@@ -186,7 +207,7 @@ def fidelity(weights: str | None, image0, image1, source: str, threads: int) -> 
     return 0
 
 
-def machine() -> str:
+def machine(device: str = "cpu") -> str:
     try:
         lscpu = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
         model = next(line.split(":", 1)[1].strip() for line in lscpu.splitlines() if line.startswith("Model name"))
@@ -199,14 +220,19 @@ def machine() -> str:
     from vmatcher_hloc.precision import cpu_has_fast_bf16
 
     native = "native bf16" if cpu_has_fast_bf16() else "no native bf16: the bf16 rows are emulated by oneDNN"
-    return (f"{model}, {os.cpu_count()} cores, {amx}, {native}, torch {torch.__version__}, "
+    gpu = f"GPU {torch.cuda.get_device_name(device)}, CUDA {torch.version.cuda}, " if device.startswith("cuda") else ""
+    return (f"{gpu}{model}, {os.cpu_count()} cores, {amx}, {native}, torch {torch.__version__}, "
             f"load average before the run {os.getloadavg()[0]:.2f}")
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", default="640x480", help="WxH of both images")
-    parser.add_argument("--configs", nargs="+", default=VMATCHER + PEERS, help=f"from {VMATCHER + PEERS}")
+    parser.add_argument("--configs", nargs="+", default=None,
+                        help=f"from {VMATCHER + PEERS} (CPU default: all), or with --device cuda {GPU_CONFIGS} "
+                             "(the default there)")
+    parser.add_argument("--device", default="cpu", help="cpu, or cuda (times after torch.cuda.synchronize(); "
+                        "memory is the peak of allocated GPU memory)")
     parser.add_argument("--weights", default=None, help="VMatcher checkpoint (default: random weights)")
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=1)
@@ -214,6 +240,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fidelity", action="store_true",
                         help="instead of timing: how many fp32 matches of VMatcher-T bf16 reproduces (--weights)")
     args = parser.parse_args(argv)
+    if args.device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            parser.error(f"--device {args.device}: this torch ({torch.__version__}) sees no CUDA device")
+    if args.configs is None:
+        args.configs = GPU_CONFIGS if args.device.startswith("cuda") else VMATCHER + PEERS
     width, height = map(int, args.size.split("x"))
     pair = "freiburg" if width <= 640 else "sceaux"  # the TUM frames are 640x480: no upsampling
     image0, image1, source = load_pair(width, height, pair)
@@ -221,12 +254,13 @@ def main(argv: list[str] | None = None) -> int:
         return fidelity(args.weights, image0, image1, source, args.threads)
     ctx = mp.get_context("spawn")
     workers, desc, base_rss = {}, {}, {}
-    print(f"# {machine()}")
+    print(f"# {machine(args.device)}")
     print(f"# images: {source} at {width}x{height}; {args.threads} threads; warm-up {args.warmup}, "
           f"{args.runs} timed runs, interleaved")
     for config in args.configs:  # start one at a time (model builds would disturb each other's timing)
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=worker, args=(child, config, args.weights, args.threads, image0, image1))
+        proc = ctx.Process(target=worker, args=(child, config, args.weights, args.threads, image0, image1,
+                                                args.device))
         proc.start()
         answer = parent.recv()
         if answer[0] == "error":
@@ -256,17 +290,19 @@ def main(argv: list[str] | None = None) -> int:
         rss[config] = conn.recv()
         proc.join()
     print(f"# load average after the run {os.getloadavg()[0]:.2f}")
-    print_table([c for c in workers if times[c]], times, matches, rss, base_rss, desc)
+    memory = "peak GPU MB allocated" if args.device.startswith("cuda") else "peak RSS MB"
+    print_table([c for c in workers if times[c]], times, matches, rss, base_rss, desc, memory)
     return 0
 
 
-def print_table(configs, times, matches, rss, base_rss, desc) -> None:
+def print_table(configs, times, matches, rss, base_rss, desc, memory: str = "peak RSS MB") -> None:
     med = {c: statistics.median(times[c]) for c in configs}
-    print("| configuration | median s | min s | matches | peak RSS MB (after build) |")
+    print(f"| configuration | median s | min s | matches | {memory} (after build) |")
     print("|---|---|---|---|---|")
     for c in configs:
         print(f"| {c} | {med[c]:.3f} | {min(times[c]):.3f} | {matches[c]} | {rss[c]:.0f} ({base_rss[c]:.0f}) |")
-    peers = [p for p in PEERS if p in med]
+    peers = [p for p in PEERS + GPU_CONFIGS if p in med and not p.startswith("vmatcher")]
+    peers = list(dict.fromkeys(peers))
     ours = [c for c in configs if c.startswith("vmatcher")]
     if peers and ours:
         print()
