@@ -1,6 +1,6 @@
 """numba CPU kernels of the fine stage (inference only): the fine windows (bf16 and float32) and the
-stage-1 dual-softmax argmax. Imported lazily by ``fine.py``, which
-falls back to the PyTorch path when numba is missing or the kernel fails."""
+stage-1 dual-softmax argmax. Imported lazily by ``fine.py``, which falls back to the PyTorch path when
+numba is missing or a kernel fails."""
 
 from __future__ import annotations
 

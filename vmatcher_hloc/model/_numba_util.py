@@ -53,6 +53,7 @@ def f32_to_bf16(x):
     u = f32_as_u32(x)
     return np.uint16((u + np.uint32(0x7FFF) + ((u >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
 
+
 def load_f32(value):  # noqa: ARG001 (numba overload below)
     """An element of a float32 array, or of a bf16 array held as uint16 bits, as float32 (in kernels)."""
     raise NotImplementedError("numba kernels only")

@@ -71,7 +71,8 @@ def _windows_kernel(half: torch.Tensor, b_ids: torch.Tensor, cells: torch.Tensor
     bf16: bit for bit torch's up2; float32: within 1-2 ulp of it (torch's vectorised sum order differs).
     The PyTorch path gathers the patches as one (1, M * C, 6, 6) image, whose up2 is slow in float32
     (~190 ms per image at 640x480 here), plus two copies of the windows."""
-    if half.dtype not in (torch.bfloat16, torch.float32) or half.device.type != "cpu" or torch.is_grad_enabled() or not _NUMBA.get():
+    if (half.dtype not in (torch.bfloat16, torch.float32) or half.device.type != "cpu" or torch.is_grad_enabled()
+            or not _NUMBA.get()):
         return None
     _, channels, height, width = half.shape
     rows, row_w = _source_pixels(cells[0] * stride - pad, size, height)
