@@ -9,7 +9,7 @@ seed: 66
 threads: 2
 precision: auto      # bf16 on a CPU with AVX512-BF16/AMX (a 2.8x slower step where emulated), else fp32
 channels_last: true
-convs_fp32: false     # bf16 convs too: fwd+bwd 3-5x faster than fp32 here (micro-step 3.1 -> 2.2 s); true keeps them fp32
+convs_fp32: false     # bf16 convs too: fwd+bwd 3-5x faster than fp32 on AMX (micro-step 3.1 -> 2.2 s); true keeps them fp32
 data:
   kind: homography
   sources: [../shared/data, "skimage:all"]

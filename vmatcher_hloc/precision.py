@@ -17,9 +17,8 @@ def cpu_has_fast_bf16() -> bool:
     emulates it: on such a CPU (Xeon model 85, AVX-512 without BF16) a VMatcher-T training step ran 2.8x
     slower in bf16 than in fp32, so only the native instruction sets count.
     """
-    cpu = getattr(torch, "cpu", None)
     try:
-        return bool(cpu._is_avx512_bf16_supported() or cpu._is_amx_tile_supported())
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
     except (AttributeError, RuntimeError):
         return False
 
