@@ -14,7 +14,7 @@ from vmatcher_hloc.config import CoarseMatchingConfig, FineMatchingConfig, get_c
 from vmatcher_hloc.model.backbone import VGGBackbone
 from vmatcher_hloc.model.blocks import Block, use_fused_add_norm
 from vmatcher_hloc.model.coarse import CoarseMatching
-from vmatcher_hloc.model.common import conv_act, conv_add, join_halves, map_pair
+from vmatcher_hloc.model.common import conv_act, conv_add, conv_float_output, join_halves, map_pair
 from vmatcher_hloc.model.fine import FineMatching, FinePreprocess, _up2, gather_windows, upsampled_windows
 from vmatcher_hloc.model.mamba import MambaVisionMixer, selective_scan
 
@@ -392,6 +392,25 @@ def test_fused_conv_add_equals_conv_plus_other() -> None:
                            other.bfloat16().contiguous(memory_format=torch.channels_last))
     assert torch.equal(other, kept) and out.dtype == torch.bfloat16
     torch.testing.assert_close(out.float(), ref, rtol=0.02, atol=0.05)
+
+
+def test_conv_float_output_is_the_float32_conv_of_the_bf16_operands() -> None:
+    """At bf16 inference: a float32 result ~1e-5 (relative) from the float32 conv of the bf16-rounded
+    input and weights, 100x closer than the plain bf16 conv; elsewhere the plain conv."""
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(32, 16, 3, padding=1, bias=False)
+    x = torch.randn(2, 32, 10, 14).contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        ref = F.conv2d(x.bfloat16().double(), conv.weight.bfloat16().double(), padding=1)
+        with torch.autocast(**BF16):
+            out, plain = conv_float_output(conv, x), conv(x)
+        assert out.dtype == torch.float32 and out.shape == ref.shape
+        scale = ref.abs().max().item()
+        err, plain_err = ((out - ref).abs().max() / scale).item(), ((plain - ref).abs().max() / scale).item()
+        assert err < 2e-5 and plain_err > 100 * err, (err, plain_err)
+        assert torch.equal(conv_float_output(conv, x), conv(x))  # fp32 inference: the plain conv
+    y = conv_float_output(conv, x)  # autograd: the plain conv
+    assert y.requires_grad and torch.allclose(y, conv(x))
 
 
 def test_fused_add_rms_norm_equals_plain_prenorm() -> None:

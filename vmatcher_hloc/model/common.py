@@ -121,6 +121,22 @@ def conv_add(conv: nn.Conv2d, x: Tensor, other: Tensor) -> Tensor:
     return conv(x) + other
 
 
+def conv_float_output(conv: nn.Conv2d, x: Tensor) -> Tensor:
+    """``conv(x)`` with a float32 result at bf16 CPU inference, at the cost of two bf16 convs (the plain op
+    elsewhere). oneDNN rounds a bf16 conv's output to bf16; the second conv adds ``-y_bf16`` in its float32
+    accumulator (the sum post-op) and returns the rounding residual, so ``y_bf16 + residual`` is within
+    ~1e-5 (relative) of the float32 conv on bf16 inputs. For the fine features, whose bf16 rounding moves
+    stage-1 argmaxes (a float32 conv costs ~4x a bf16 one on AMX)."""
+    if _fused_dtype(x) != torch.bfloat16 or conv.padding_mode != "zeros" or conv.bias is not None:
+        return conv(x)
+    args = (conv.padding, conv.stride, conv.dilation, conv.groups)
+    xb, weight = x.to(torch.bfloat16), conv.weight.to(torch.bfloat16)
+    rounded = torch.ops.mkldnn._convolution_pointwise(xb, weight, None, *args, "none", [], "")
+    residual = torch.ops.mkldnn._convolution_pointwise.binary(xb, rounded.neg(), weight, None, *args, "add", None,
+                                                              None, [], None)
+    return rounded.float().add_(residual)
+
+
 def linear_silu_gate(linear: nn.Linear, x: Tensor) -> Tensor | None:
     """``a * SiLU(g)`` with ``[a, g] = linear(x)`` (no bias) in two oneDNN kernels, the SiLU and the product
     as post-ops: ``linear_swish(x, W_g)``, then ``linear(x, W_a) * that``. bf16 CPU inference only (None

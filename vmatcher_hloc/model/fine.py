@@ -11,7 +11,7 @@ from torch import nn
 
 from ..config import FineMatchingConfig
 from .backbone import fuse_conv_bn
-from .common import GridSize, OptionalKernels, conv_act, conv_add, numpy_rows, tokens_to_map
+from .common import GridSize, OptionalKernels, conv_act, conv_add, conv_float_output, numpy_rows, tokens_to_map
 
 logger = logging.getLogger(__name__)
 
@@ -123,11 +123,13 @@ def upsampled_windows(half: torch.Tensor, b_ids: torch.Tensor, cell_ids: torch.T
     return windows.reshape(m, size * size, channels)
 
 
-def conv_bn_leaky_conv(seq: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+def conv_bn_leaky_conv(seq: nn.Sequential, x: torch.Tensor, float_output: bool = False) -> torch.Tensor:
     """``layer*_outconv2``: conv3x3 -> BN -> LeakyReLU -> conv3x3 (the BN folded into the first conv and
-    the activation fused with it after :meth:`FinePreprocess.fuse`)."""
+    the activation fused with it after :meth:`FinePreprocess.fuse`). ``float_output``: the last conv's
+    result in float32 at bf16 CPU inference (:func:`conv_float_output`)."""
     if isinstance(seq[1], nn.Identity):
-        return seq[3](conv_act(seq[0], x, "leaky_relu", seq[2].negative_slope))
+        hidden = conv_act(seq[0], x, "leaky_relu", seq[2].negative_slope)
+        return conv_float_output(seq[3], hidden) if float_output else seq[3](hidden)
     return seq(x)
 
 
@@ -151,7 +153,9 @@ class FinePreprocess(nn.Module):
         """The fine map before its last up2: (B, 64, H/2, W/2)."""
         c = _up2(self.layer3_outconv(feat_c))
         x2 = _up2(conv_bn_leaky_conv(self.layer2_outconv2, conv_add(self.layer2_outconv, feats_x2, c)))
-        return conv_bn_leaky_conv(self.layer1_outconv2, conv_add(self.layer1_outconv, feats_x1, x2))
+        # the fine features in float32 under bf16 inference: their bf16 rounding alone moved 1 in 13 stage-1
+        # pixels (fp32 matches reproduced within 1 px: 94.5% -> 95.6%, shipped weights, Opt, 640x480)
+        return conv_bn_leaky_conv(self.layer1_outconv2, conv_add(self.layer1_outconv, feats_x1, x2), float_output=True)
 
     def fine_map(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor) -> torch.Tensor:
         """The full-resolution fine map (B, 64, H, W) (the windows are taken without building it)."""
