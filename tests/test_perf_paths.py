@@ -21,6 +21,7 @@ from vmatcher_hloc.model.mamba import MambaVisionMixer, selective_scan
 from tests.helpers import FIXTURES
 
 BF16 = dict(device_type="cpu", dtype=torch.bfloat16)
+HAS_NUMBA = importlib.util.find_spec("numba") is not None
 
 
 def features_with_ties(seed: int, n: int = 2, length: int = 300, width: int = 260) -> tuple[torch.Tensor, ...]:
@@ -52,6 +53,80 @@ def test_chunked_coarse_selection_equals_full_matrix(mode: str, cached: bool) ->
             assert torch.equal(ref["mconf"], new["mconf"])
         else:
             torch.testing.assert_close(new["mconf"], ref["mconf"], rtol=1e-5, atol=1e-10)
+
+
+@pytest.mark.parametrize(("scale", "thr"), [(0.7, 0.01), (0.8, 0.1), (0.8, 0.3)])
+def test_one_pass_full_selection_equals_full_matrix_and_two_pass(scale: float, thr: float, monkeypatch) -> None:
+    """Full mode at thr >= ONE_PASS_MIN_THR keeps only the row-probability candidates: the same matches as
+    the dual-softmax matrix and as the two-pass path, with many confidences just above the threshold,
+    tied rows and columns and border cells."""
+    from vmatcher_hloc.model import coarse
+
+    g = torch.Generator().manual_seed(7)
+    f0 = torch.randn(2, 300, 256, generator=g) * scale
+    f1 = f0[:, torch.randperm(300, generator=g)[:260]] + torch.randn(2, 260, 256, generator=g) * scale * torch.rand(
+        1, 260, 1, generator=g)
+    f1[:, 5] = f1[:, 17]  # ties in rows
+    f0[:, 40] = f0[:, 41]  # ties in columns
+    hw0, hw1 = (15, 20), (13, 20)
+    cm = CoarseMatching(CoarseMatchingConfig(thr=thr), chunk_rows=37)
+    ref = cm.select(cm.similarity(f0, f1), hw0, hw1)
+    one_pass = cm.select_chunked(f0, f1, hw0, hw1)  # autograd on: the PyTorch ops
+    with torch.no_grad():
+        one_pass_numba = cm.select_chunked(f0, f1, hw0, hw1)  # the numba kernels (where numba is installed)
+    monkeypatch.setattr(coarse, "ONE_PASS_MIN_THR", 2.0)
+    two_pass = cm.select_chunked(f0, f1, hw0, hw1)
+    assert len(ref["i_ids"]) > 60 and (ref["mconf"] < 2.7 * thr).sum() >= 5, ref["mconf"]
+    for other in (ref, two_pass, one_pass_numba):
+        for key in ("b_ids", "i_ids", "j_ids"):
+            assert torch.equal(one_pass[key], other[key]), key
+        torch.testing.assert_close(one_pass["mconf"], other["mconf"], rtol=1e-5, atol=1e-10)
+    assert not coarse._NUMBA.failed  # the kernels ran (or numba is missing: the PyTorch path twice)
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+def test_coarse_kernel_failure_in_a_later_block_falls_back_for_the_whole_pair(monkeypatch, caplog) -> None:
+    from vmatcher_hloc.model import _coarse_numba, coarse
+
+    monkeypatch.setattr(coarse._NUMBA, "failed", False)
+    monkeypatch.setattr(coarse._NUMBA, "module", None)
+    calls, real = [], _coarse_numba.block_stats
+
+    def fails_on_the_third_block(*args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("Failed in nopython mode pipeline")
+        real(*args)
+
+    monkeypatch.setattr(_coarse_numba, "block_stats", fails_on_the_third_block)
+    g = torch.Generator().manual_seed(1)
+    f0 = torch.randn(1, 300, 256, generator=g)
+    f1 = f0[:, :260] + 0.5 * torch.randn(1, 260, 256, generator=g)
+    cm = CoarseMatching(CoarseMatchingConfig(thr=0.1), chunk_rows=37)
+    ref = cm.select(cm.similarity(f0, f1), (15, 20), (13, 20))
+    with torch.no_grad(), caplog.at_level("WARNING"):
+        new = cm.select_chunked(f0, f1, (15, 20), (13, 20))
+    assert len(calls) == 3 and coarse._NUMBA.failed and caplog.text.count("the numba kernel failed") == 1
+    assert len(ref["i_ids"]) > 100
+    for key in ("i_ids", "j_ids"):
+        assert torch.equal(ref[key], new[key])
+
+
+def test_one_pass_full_selection_takes_the_first_of_tied_mutual_maxima() -> None:
+    """Row 0 has two equal columns, both maxima of their column (conf 0.5 each): select() keeps the first."""
+    f0 = torch.zeros(1, 2, 256)
+    f1 = torch.zeros(1, 3, 256)
+    f0[0, 0, 0], f0[0, 1, 1] = 16.0, 16.0
+    f1[0, 0, 0] = f1[0, 1, 0] = f1[0, 2, 1] = 16.0
+    cm = CoarseMatching(CoarseMatchingConfig(thr=0.2, border_rm=0))
+    ref = cm.select(cm.similarity(f0, f1), (1, 2), (1, 3))
+    assert ref["i_ids"].tolist() == [0, 1] and ref["j_ids"].tolist() == [0, 2]
+    for grad in (True, False):  # the PyTorch ops and the numba kernels
+        with torch.set_grad_enabled(grad):
+            new = cm.select_chunked(f0, f1, (1, 2), (1, 3))
+        for key in ("i_ids", "j_ids"):
+            assert torch.equal(ref[key], new[key])
+        torch.testing.assert_close(new["mconf"], ref["mconf"], rtol=1e-5, atol=0)
 
 
 def test_logsumexp_helpers_with_far_below_maximum_logits() -> None:
@@ -118,7 +193,6 @@ def test_forward_without_conf_matrix_equals_reference_path() -> None:
             torch.testing.assert_close(new[key], ref[key], rtol=1e-5, atol=1e-9)
 
 
-HAS_NUMBA = importlib.util.find_spec("numba") is not None
 
 
 @pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import logging
+import math
 from contextlib import nullcontext
 
 import torch
 from torch import nn
 
 from ..config import CoarseMatchingConfig
-from .common import GridSize
+from .common import GridSize, OptionalKernels, numpy_rows
+
+logger = logging.getLogger(__name__)
+_NUMBA = OptionalKernels(f"{__package__}._coarse_numba", "coarse-selection kernels", "the PyTorch path", logger)
 
 
 def border_mask(hw: GridSize, border: int, device: torch.device) -> torch.Tensor:
@@ -31,6 +36,8 @@ def cell_coordinates(ids: torch.Tensor, hw: GridSize, scale: float | torch.Tenso
 # torch's CPU exp 15-20x slower (most logits of a row lie far below its maximum). The clamped terms are
 # < 1.7e-38 next to the maximum's exp(0) = 1, so the sums (and logsumexps) come out the same.
 EXP_FLOOR = -87.0
+# full mode at thresholds from here on selects in one pass over the logits (CoarseMatching._select_full_one_pass)
+ONE_PASS_MIN_THR = 0.01
 
 
 def _exp_shifted(x: torch.Tensor, top: torch.Tensor) -> torch.Tensor:
@@ -63,6 +70,41 @@ class _OnlineLogSumExp:
 
     def result(self) -> torch.Tensor:
         return self.sum.log() + self.max
+
+
+class _BlockStatsKernels:
+    """The numba side of the one-pass full selection for one pair: row logsumexps and candidates per block
+    of float32 logits, column logsumexps over all blocks."""
+
+    @staticmethod
+    def usable(f0: torch.Tensor) -> bool:
+        return f0.device.type == "cpu" and not torch.is_grad_enabled() and _NUMBA.get() is not None
+
+    def __init__(self, width: int, log_floor: float):
+        self.log_floor = log_floor
+        self.cap = int(math.exp(-log_floor)) + 2  # row probabilities >= exp(log_floor) sum to at most 1
+        self.col_max = torch.full((width,), -math.inf)
+        self.col_sum = torch.zeros(width)
+        self.block_max = torch.empty(width)
+
+    def block(self, sim: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """(i, j, row_lse) of one (R, S) block, i and j in (i, j) order; None where the kernels fail."""
+        sim = sim.float().contiguous()
+        row_lse = torch.empty(len(sim))
+        cand_j = torch.empty(len(sim), self.cap, dtype=torch.long)
+        count = torch.empty(len(sim), dtype=torch.long)
+        if not _NUMBA.run("block_stats", numpy_rows(sim), self.log_floor, row_lse.numpy(), cand_j.numpy(),
+                          count.numpy(), self.col_max.numpy(), self.col_sum.numpy(), self.block_max.numpy(),
+                          torch.get_num_threads()):
+            return None
+        if int(count.max()) > self.cap:  # more candidates than probabilities allow: only through NaN logits
+            _NUMBA.disable(f"a row has {int(count.max())} > {self.cap} candidates")
+            return None
+        keep = torch.arange(self.cap)[None, :] < count[:, None]
+        return keep.nonzero()[:, 0], cand_j[keep], row_lse
+
+    def col_lse(self) -> torch.Tensor:
+        return self.col_sum.log() + self.col_max
 
 
 class CoarseMatching(nn.Module):
@@ -137,6 +179,12 @@ class CoarseMatching(nn.Module):
         out: dict[str, list[torch.Tensor]] = {"b_ids": [], "i_ids": [], "j_ids": [], "mconf": []}
         for b in range(feat0.shape[0]):
             f0, f1 = self._operand(feat0[b:b + 1]), self._operand(feat1[b:b + 1])
+            if full and cfg.thr >= ONE_PASS_MIN_THR:
+                i, j, conf = self._select_full_one_pass(f0, f1, valid0, valid1)
+                out["b_ids"].append(torch.full_like(i, b))
+                for key, v in (("i_ids", i), ("j_ids", j), ("mconf", conf)):
+                    out[key].append(v)
+                continue
             cache = length * f1.shape[1] <= self.max_cached
             blocks, row_lse, col_lse = [], [], _OnlineLogSumExp()
 
@@ -208,6 +256,46 @@ class CoarseMatching(nn.Module):
             empty = feat0.new_zeros(0, dtype=torch.long)
             return {"b_ids": empty, "i_ids": empty, "j_ids": empty, "mconf": feat0.new_zeros(0)}
         return {k: torch.cat(v) for k, v in out.items()}
+
+    def _select_full_one_pass(self, f0: torch.Tensor, f1: torch.Tensor, valid0: torch.Tensor,
+                              valid1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Full mode of :meth:`select_chunked` for one image pair (operands (1, L, C), (1, S, C)) in one pass
+        over the logits, without keeping or recomputing them: (i_ids, j_ids, mconf).
+
+        conf = p_row * p_col <= p_row, so a match (conf > thr) has a row probability above thr: at most
+        1 / thr entries per row. Pass 1 keeps these candidates (with a slack, so that they stay a superset
+        whatever the rounding) and the log-normalisers; every other entry has conf < thr, below any match,
+        so the row and column maxima and the mutual test are decided among the candidates, on the score
+        2 sim - lse_S - lse_L of the two-pass path.
+        """
+        log_floor = math.log(self.cfg.thr) - 1e-3
+        kernels = _BlockStatsKernels(f1.shape[1], log_floor) if _BlockStatsKernels.usable(f0) else None
+        col_lse = _OnlineLogSumExp()
+        found: list[tuple[torch.Tensor, ...]] = []
+        for start in range(0, f0.shape[1], self.chunk_rows):
+            sim = self._product(f0[:, start:start + self.chunk_rows], f1)[0]
+            if kernels is not None:
+                stats = kernels.block(sim)
+                if stats is None:  # a kernel failed and is disabled now: the pair again, on the PyTorch path
+                    return self._select_full_one_pass(f0, f1, valid0, valid1)
+                i, j, row_lse = stats
+            else:
+                col_lse.update(sim)
+                row_lse = _logsumexp_rows(sim)
+                i, j = (sim >= (row_lse + log_floor)[:, None]).nonzero(as_tuple=True)  # in (i, j) order
+            found.append((i + start, j, sim[i, j], row_lse[i]))
+        i, j, sim, row_lse = (torch.cat(parts) for parts in zip(*found))
+        col_norm = (kernels.col_lse() if kernels is not None else col_lse.result())[j]
+        score = (2 * sim - row_lse) - col_norm
+        row_top, col_top = (score.new_full((n,), -math.inf).scatter_reduce_(0, ids, score, "amax")
+                            for n, ids in ((f0.shape[1], i), (f1.shape[1], j)))
+        conf = (sim - row_lse).exp() * (sim - col_norm).exp()
+        mutual = (score == row_top[i]) & (score == col_top[j])
+        hit = (mutual & valid0[i] & valid1[j] & (conf > self.cfg.thr)).nonzero()[:, 0]
+        i, j, conf = i[hit], j[hit], conf[hit]
+        first = torch.ones_like(i, dtype=torch.bool)  # select() takes the first j of tied maxima
+        first[1:] = i[1:] != i[:-1]
+        return i[first], j[first], conf[first]
 
     def forward(self, feat0: torch.Tensor, feat1: torch.Tensor, hw0_i: GridSize, hw0_c: GridSize,
                 hw1_c: GridSize, scale0: torch.Tensor | None = None, scale1: torch.Tensor | None = None,

@@ -1,0 +1,86 @@
+"""numba CPU kernels of the one-pass full-mode coarse selection (inference only): per block of float32
+logits, the row logsumexps with the row-probability candidates, and the running column logsumexps. One
+kernel pass over the block replaces ~10 PyTorch passes with their temporaries (max, shift, clamp, exp, sum
+per direction, then a compare); the selection falls back to those when numba is missing or a kernel fails.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ._numba_util import run_split
+from ._scan_numba import _FLAGS, expf
+
+_LANES = 16  # independent partial maxima / sums per row: vectorised reductions without reassociating float adds
+
+
+@njit(nogil=True, fastmath=_FLAGS, cache=True, boundscheck=False)
+def row_stats_rows(sim, log_floor, row_lse, cand_j, cand_count, r0, r1):
+    """Rows [r0, r1) of sim (R, S): row_lse[i] = logsumexp_j sim[i, j]; cand_count[i] = the number of j with
+    sim[i, j] >= row_lse[i] + log_floor, the first cand_j.shape[1] of them in cand_j[i] (ascending).
+    (Loops over slices: numba's loops over range(a, b) of a 2-D index did not vectorise, ~8x slower.)"""
+    cols, cap = sim.shape[1], cand_j.shape[1]
+    body = cols - cols % _LANES
+    lanes = np.empty(_LANES, np.float32)
+    for i in range(r0, r1):
+        row = sim[i]
+        top = row[0]
+        if body:
+            lanes[:] = row[:_LANES]
+            for j0 in range(_LANES, body, _LANES):
+                chunk = row[j0:j0 + _LANES]
+                for k in range(_LANES):
+                    lanes[k] = max(lanes[k], chunk[k])
+            for k in range(_LANES):
+                top = max(top, lanes[k])
+        for j in range(body, cols):
+            top = max(top, row[j])
+        lanes[:] = np.float32(0.0)
+        for j0 in range(0, body, _LANES):
+            chunk = row[j0:j0 + _LANES]
+            for k in range(_LANES):
+                lanes[k] += expf(chunk[k] - top)
+        total = np.float32(0.0)
+        for k in range(_LANES):
+            total += lanes[k]
+        for j in range(body, cols):
+            total += expf(row[j] - top)
+        lse = np.float32(np.log(total)) + top
+        row_lse[i] = lse
+        bound = lse + log_floor
+        n = 0
+        for j in range(cols):
+            if row[j] >= bound:
+                if n < cap:
+                    cand_j[i, n] = j
+                n += 1
+        cand_count[i] = n
+
+
+@njit(nogil=True, fastmath=_FLAGS, cache=True, boundscheck=False)
+def col_stats_cols(sim, col_max, col_sum, block_max, c0, c1):
+    """Columns [c0, c1) of sim (R, S) into a running logsumexp over rows: sum_i exp(sim[i, j] - col_max[j])
+    in col_sum, with col_max raised to the block's maximum first (col_sum rescaled)."""
+    top, total, block = col_max[c0:c1], col_sum[c0:c1], block_max[c0:c1]
+    block[:] = sim[0, c0:c1]
+    for i in range(1, sim.shape[0]):
+        row = sim[i, c0:c1]
+        for j in range(len(row)):
+            block[j] = max(block[j], row[j])
+    for j in range(len(block)):
+        new_top = max(top[j], block[j])
+        total[j] = total[j] * expf(top[j] - new_top)
+        top[j] = new_top
+    for i in range(sim.shape[0]):
+        row = sim[i, c0:c1]
+        for j in range(len(row)):
+            total[j] += expf(row[j] - top[j])
+
+
+def block_stats(sim: np.ndarray, log_floor: float, row_lse: np.ndarray, cand_j: np.ndarray,
+                cand_count: np.ndarray, col_max: np.ndarray, col_sum: np.ndarray, block_max: np.ndarray,
+                threads: int) -> None:
+    """Both kernels over one block, each split over ``threads`` (rows, then columns)."""
+    run_split(row_stats_rows, sim.shape[0], threads, sim, np.float32(log_floor), row_lse, cand_j, cand_count)
+    run_split(col_stats_cols, sim.shape[1], threads, sim, col_max, col_sum, block_max)
