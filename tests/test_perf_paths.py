@@ -438,6 +438,23 @@ def test_backbone_fused_equals_unfused() -> None:
         torch.testing.assert_close(out[key], ref[key], rtol=0, atol=1e-4)
 
 
+@pytest.mark.parametrize("train", [False, True])
+def test_backbone_first_block_runs_in_float32_under_bf16_autocast(train: bool) -> None:
+    """block_1 sees the float32 image and returns float32 (its output is then rounded by block_2's bf16
+    conv only): the bf16 rounding there cost 0.06 homography AUC@3 with the shipped weights."""
+    torch.manual_seed(0)
+    backbone = VGGBackbone().train(train)
+    if not train:
+        backbone.eval().fuse()
+    seen = {}
+    backbone.block_1.register_forward_hook(lambda mod, args, out: seen.update(inp=args[0].dtype, out=out.dtype))
+    image = torch.rand(1, 1, 64, 48).contiguous(memory_format=torch.channels_last)
+    with torch.set_grad_enabled(train), torch.autocast(**BF16):
+        out = backbone(image)
+    assert seen == {"inp": torch.float32, "out": torch.float32}
+    assert out["feats_x1"].dtype == torch.bfloat16  # the other blocks stay bf16
+
+
 def test_bf16_matches_stay_close_to_fp32() -> None:
     """Fixture T (real images, but random weights: flat fine-level scores, so only a loose bound):
     bf16 keeps most coarse matches and reproduces over half of the fp32 matches within 1 px."""
