@@ -33,9 +33,10 @@ def features_with_ties(seed: int, n: int = 2, length: int = 300, width: int = 26
     return f0, f1
 
 
+@pytest.mark.parametrize("kernels", [False, True])  # autograd on: the PyTorch ops; off: the numba kernels
 @pytest.mark.parametrize("cached", [True, False])
 @pytest.mark.parametrize("mode", ["full", "opt-fp32", "opt-bf16"])
-def test_chunked_coarse_selection_equals_full_matrix(mode: str, cached: bool) -> None:
+def test_chunked_coarse_selection_equals_full_matrix(mode: str, cached: bool, kernels: bool) -> None:
     skip, autocast = mode != "full", mode == "opt-bf16"
     thresholds = (0.0, 2e-5) if mode == "full" else (-1e9, 0.5)
     for seed, thr in enumerate(thresholds):
@@ -43,7 +44,7 @@ def test_chunked_coarse_selection_equals_full_matrix(mode: str, cached: bool) ->
                             max_cached=2 ** 26 if cached else 0)
         f0, f1 = features_with_ties(seed)
         hw0, hw1 = (15, 20), (13, 20)
-        with torch.autocast(**BF16, enabled=autocast):
+        with torch.autocast(**BF16, enabled=autocast), torch.set_grad_enabled(not kernels):
             ref = cm.select(cm.similarity(f0, f1), hw0, hw1)
             new = cm.select_chunked(f0, f1, hw0, hw1)
         assert len(ref["i_ids"]) > 20
@@ -112,13 +113,16 @@ def test_coarse_kernel_failure_in_a_later_block_falls_back_for_the_whole_pair(mo
         assert torch.equal(ref[key], new[key])
 
 
-def test_one_pass_full_selection_takes_the_first_of_tied_mutual_maxima() -> None:
-    """Row 0 has two equal columns, both maxima of their column (conf 0.5 each): select() keeps the first."""
+@pytest.mark.parametrize("skip_softmax", [False, True])
+def test_chunked_selection_takes_the_first_of_tied_mutual_maxima(skip_softmax: bool) -> None:
+    """Row 0 has two equal columns, both maxima of their column (conf 0.5 each, or equal logits in Opt):
+    select() keeps the first, and so do the one-pass full path, the Opt path and their kernels."""
     f0 = torch.zeros(1, 2, 256)
     f1 = torch.zeros(1, 3, 256)
     f0[0, 0, 0], f0[0, 1, 1] = 16.0, 16.0
     f1[0, 0, 0] = f1[0, 1, 0] = f1[0, 2, 1] = 16.0
-    cm = CoarseMatching(CoarseMatchingConfig(thr=0.2, border_rm=0))
+    cm = CoarseMatching(CoarseMatchingConfig(thr=-1e9 if skip_softmax else 0.2, border_rm=0,
+                                             skip_softmax=skip_softmax))
     ref = cm.select(cm.similarity(f0, f1), (1, 2), (1, 3))
     assert ref["i_ids"].tolist() == [0, 1] and ref["j_ids"].tolist() == [0, 2]
     for grad in (True, False):  # the PyTorch ops and the numba kernels
@@ -143,8 +147,9 @@ def test_logsumexp_helpers_with_far_below_maximum_logits() -> None:
     torch.testing.assert_close(online.result(), torch.logsumexp(x, 0), rtol=0, atol=1e-4)
 
 
+@pytest.mark.parametrize("kernels", [False, True])
 @pytest.mark.parametrize("skip_softmax", [True, False])
-def test_chunked_selection_when_the_first_row_maximum_is_not_its_columns(skip_softmax: bool) -> None:
+def test_chunked_selection_when_the_first_row_maximum_is_not_its_columns(skip_softmax: bool, kernels: bool) -> None:
     """Row 0 ties at columns 0 and 1, column 0's maximum is in row 1: the match of row 0 is column 1 (the
     first j that is both a row and a column maximum), which the chunked path finds on its tie path."""
     f0 = torch.zeros(1, 2, 256)
@@ -156,21 +161,23 @@ def test_chunked_selection_when_the_first_row_maximum_is_not_its_columns(skip_so
     cm = CoarseMatching(CoarseMatchingConfig(skip_softmax=skip_softmax, fp16matmul=False, thr=-1e9 if skip_softmax
                                              else 0.0, border_rm=0), chunk_rows=1)
     ref = cm.select(cm.similarity(f0, f1), (1, 2), (1, 2))
-    new = cm.select_chunked(f0, f1, (1, 2), (1, 2))
+    with torch.set_grad_enabled(not kernels):
+        new = cm.select_chunked(f0, f1, (1, 2), (1, 2))
     assert ref["i_ids"].tolist() == [0, 1] and ref["j_ids"].tolist() == [1, 0]
     for key in ("i_ids", "j_ids"):
         assert torch.equal(ref[key], new[key])
     torch.testing.assert_close(new["mconf"], ref["mconf"], rtol=1e-5, atol=0)
 
 
-def test_chunked_opt_selection_under_heavy_ties() -> None:
+@pytest.mark.parametrize("kernels", [False, True])
+def test_chunked_opt_selection_under_heavy_ties(kernels: bool) -> None:
     """Near-constant features (random weights do this) give rows with hundreds of tied bf16 logits."""
     g = torch.Generator().manual_seed(3)
     base = torch.randn(6, 256, generator=g) * 4
     f0 = base[torch.randint(0, 6, (1, 300), generator=g)]
     f1 = base[torch.randint(0, 6, (1, 260), generator=g)]
     cm = CoarseMatching(CoarseMatchingConfig(skip_softmax=True, fp16matmul=True, thr=-1e9), chunk_rows=50)
-    with torch.autocast(**BF16):
+    with torch.autocast(**BF16), torch.set_grad_enabled(not kernels):
         ref = cm.select(cm.similarity(f0, f1), (15, 20), (13, 20))
         new = cm.select_chunked(f0, f1, (15, 20), (13, 20))
     assert len(ref["i_ids"]) > 50

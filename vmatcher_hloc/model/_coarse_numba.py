@@ -1,6 +1,7 @@
-"""numba CPU kernels of the one-pass full-mode coarse selection (inference only): per block of float32
-logits, the row logsumexps with the row-probability candidates, and the running column logsumexps. One
-kernel pass over the block replaces ~10 PyTorch passes with their temporaries (max, shift, clamp, exp, sum
+"""numba CPU kernels of the blockwise coarse selection (inference only). Full mode: per block of float32
+logits, the row logsumexps with the row-probability candidates, and the running column logsumexps. Opt:
+per block of float32 or bf16 logits, the first row maxima and the running column maxima. One kernel pass
+over the block replaces several PyTorch passes with their temporaries (full: max, shift, clamp, exp, sum
 per direction, then a compare); the selection falls back to those when numba is missing or a kernel fails.
 """
 
@@ -9,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._numba_util import run_split
+from ._numba_util import load_f32, run_split
 from ._scan_numba import _FLAGS, expf
 
 _LANES = 16  # independent partial maxima / sums per row: vectorised reductions without reassociating float adds
@@ -84,3 +85,47 @@ def block_stats(sim: np.ndarray, log_floor: float, row_lse: np.ndarray, cand_j: 
     """Both kernels over one block, each split over ``threads`` (rows, then columns)."""
     run_split(row_stats_rows, sim.shape[0], threads, sim, np.float32(log_floor), row_lse, cand_j, cand_count)
     run_split(col_stats_cols, sim.shape[1], threads, sim, col_max, col_sum, block_max)
+
+
+@njit(nogil=True, fastmath=_FLAGS, cache=True, boundscheck=False)
+def row_max_rows(sim, row_top, row_arg, r0, r1):
+    """Rows [r0, r1) of sim (R, S), float32 or bf16 bits: row_top[i] = max_j, row_arg[i] = its first j."""
+    cols = sim.shape[1]
+    body = cols - cols % _LANES
+    lanes = np.empty(_LANES, np.float32)
+    for i in range(r0, r1):
+        row = sim[i]
+        top = load_f32(row[0])
+        if body:
+            for k in range(_LANES):
+                lanes[k] = load_f32(row[k])
+            for j0 in range(_LANES, body, _LANES):
+                chunk = row[j0:j0 + _LANES]
+                for k in range(_LANES):
+                    lanes[k] = max(lanes[k], load_f32(chunk[k]))
+            for k in range(_LANES):
+                top = max(top, lanes[k])
+        for j in range(body, cols):
+            top = max(top, load_f32(row[j]))
+        j = 0
+        while j < cols - 1 and load_f32(row[j]) != top:  # bounded: a NaN maximum equals nothing
+            j += 1
+        row_top[i] = top
+        row_arg[i] = j
+
+
+@njit(nogil=True, fastmath=_FLAGS, cache=True, boundscheck=False)
+def col_max_cols(sim, col_max, c0, c1):
+    """Columns [c0, c1) of sim (R, S), float32 or bf16 bits, into the running maxima col_max (float32)."""
+    top = col_max[c0:c1]
+    for i in range(sim.shape[0]):
+        row = sim[i, c0:c1]
+        for j in range(len(row)):
+            top[j] = max(top[j], load_f32(row[j]))
+
+
+def block_maxima(sim: np.ndarray, row_top: np.ndarray, row_arg: np.ndarray, col_max: np.ndarray,
+                 threads: int) -> None:
+    """Opt: the first row maxima of one block and the running column maxima, each split over ``threads``."""
+    run_split(row_max_rows, sim.shape[0], threads, sim, row_top, row_arg)
+    run_split(col_max_cols, sim.shape[1], threads, sim, col_max)

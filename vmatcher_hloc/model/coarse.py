@@ -72,13 +72,14 @@ class _OnlineLogSumExp:
         return self.sum.log() + self.max
 
 
+def _kernels_usable(t: torch.Tensor) -> bool:
+    """Whether the numba selection kernels apply (CPU inference with numba importable)."""
+    return t.device.type == "cpu" and not torch.is_grad_enabled() and _NUMBA.get() is not None
+
+
 class _BlockStatsKernels:
     """The numba side of the one-pass full selection for one pair: row logsumexps and candidates per block
     of float32 logits, column logsumexps over all blocks."""
-
-    @staticmethod
-    def usable(f0: torch.Tensor) -> bool:
-        return f0.device.type == "cpu" and not torch.is_grad_enabled() and _NUMBA.get() is not None
 
     def __init__(self, width: int, log_floor: float):
         self.log_floor = log_floor
@@ -202,14 +203,25 @@ class CoarseMatching(nn.Module):
             # blocks fragment the heap (measured: +0.7 GB peak RSS at 1184 px in some runs)
             col_max = None
             row_top, row_arg = None, torch.empty(length, dtype=torch.long, device=feat0.device)
+            opt_kernels = not full and _kernels_usable(f0)
+            if opt_kernels:  # float32 buffers: bf16 logits compare like their float32 copies
+                col_max, row_top = torch.full((f1.shape[1],), -math.inf), torch.empty(length)
             for k, start in enumerate(starts):  # pass 1
                 value = block(k)
-                if col_max is None:
+                if opt_kernels:  # Opt: first row maxima and running column maxima in one kernel call each
+                    top, arg = row_top[start:start + rows], row_arg[start:start + rows]
+                    if not _NUMBA.run("block_maxima", numpy_rows(value.contiguous()), top.numpy(), arg.numpy(),
+                                      col_max.numpy(), torch.get_num_threads()):
+                        torch.maximum(col_max, value.amax(0).float(), out=col_max)
+                        block_top, block_arg = value.max(1)
+                        top.copy_(block_top)
+                        arg.copy_(block_arg)
+                elif col_max is None:
                     col_max = value.amax(0)
                     row_top = value.new_empty(length)
                 else:
                     torch.maximum(col_max, value.amax(0), out=col_max)
-                if not full:  # Opt: the row maxima (and their first positions) are final already
+                if not full and not opt_kernels:  # Opt: the row maxima (and their first positions) are final
                     torch.max(value, 1, out=(row_top[start:start + rows], row_arg[start:start + rows]))
                 if cache:
                     blocks.append(value)
@@ -269,7 +281,7 @@ class CoarseMatching(nn.Module):
         2 sim - lse_S - lse_L of the two-pass path.
         """
         log_floor = math.log(self.cfg.thr) - 1e-3
-        kernels = _BlockStatsKernels(f1.shape[1], log_floor) if _BlockStatsKernels.usable(f0) else None
+        kernels = _BlockStatsKernels(f1.shape[1], log_floor) if _kernels_usable(f0) else None
         col_lse = _OnlineLogSumExp()
         found: list[tuple[torch.Tensor, ...]] = []
         for start in range(0, f0.shape[1], self.chunk_rows):
