@@ -126,7 +126,7 @@ def conv_float_output(conv: nn.Conv2d, x: Tensor) -> Tensor:
     elsewhere). oneDNN rounds a bf16 conv's output to bf16; the second conv adds ``-y_bf16`` in its float32
     accumulator (the sum post-op) and returns the rounding residual, so ``y_bf16 + residual`` is within
     ~1e-5 (relative) of the float32 conv on bf16 inputs. For the fine features, whose bf16 rounding moves
-    stage-1 argmaxes (a float32 conv costs ~4x a bf16 one on AMX)."""
+    stage-1 argmaxes (on AMX a bf16 3x3 conv ran 8.7x faster than float32, so two cost ~1/4 of one)."""
     if _fused_dtype(x) != torch.bfloat16 or conv.padding_mode != "zeros" or conv.bias is not None:
         return conv(x)
     args = (conv.padding, conv.stride, conv.dilation, conv.groups)
