@@ -16,6 +16,26 @@ from ._scan_numba import _FLAGS, expf
 _LANES = 16  # independent partial maxima / sums per row: vectorised reductions without reassociating float adds
 
 
+@njit(inline="always", fastmath=_FLAGS, cache=True)
+def row_maximum(row, lanes):
+    """max of a float32 or bf16-bits row, over ``_LANES`` running maxima (``lanes`` is scratch)."""
+    cols = len(row)
+    body = cols - cols % _LANES
+    top = load_f32(row[0])
+    if body:
+        for k in range(_LANES):
+            lanes[k] = load_f32(row[k])
+        for j0 in range(_LANES, body, _LANES):
+            chunk = row[j0:j0 + _LANES]
+            for k in range(_LANES):
+                lanes[k] = max(lanes[k], load_f32(chunk[k]))
+        for k in range(_LANES):
+            top = max(top, lanes[k])
+    for j in range(body, cols):
+        top = max(top, load_f32(row[j]))
+    return top
+
+
 @njit(nogil=True, fastmath=_FLAGS, cache=True, boundscheck=False)
 def row_stats_rows(sim, log_floor, row_lse, cand_j, cand_count, r0, r1):
     """Rows [r0, r1) of sim (R, S): row_lse[i] = logsumexp_j sim[i, j]; cand_count[i] = the number of j with
@@ -26,17 +46,7 @@ def row_stats_rows(sim, log_floor, row_lse, cand_j, cand_count, r0, r1):
     lanes = np.empty(_LANES, np.float32)
     for i in range(r0, r1):
         row = sim[i]
-        top = row[0]
-        if body:
-            lanes[:] = row[:_LANES]
-            for j0 in range(_LANES, body, _LANES):
-                chunk = row[j0:j0 + _LANES]
-                for k in range(_LANES):
-                    lanes[k] = max(lanes[k], chunk[k])
-            for k in range(_LANES):
-                top = max(top, lanes[k])
-        for j in range(body, cols):
-            top = max(top, row[j])
+        top = row_maximum(row, lanes)
         lanes[:] = np.float32(0.0)
         for j0 in range(0, body, _LANES):
             chunk = row[j0:j0 + _LANES]
@@ -91,22 +101,10 @@ def block_stats(sim: np.ndarray, log_floor: float, row_lse: np.ndarray, cand_j: 
 def row_max_rows(sim, row_top, row_arg, r0, r1):
     """Rows [r0, r1) of sim (R, S), float32 or bf16 bits: row_top[i] = max_j, row_arg[i] = its first j."""
     cols = sim.shape[1]
-    body = cols - cols % _LANES
     lanes = np.empty(_LANES, np.float32)
     for i in range(r0, r1):
         row = sim[i]
-        top = load_f32(row[0])
-        if body:
-            for k in range(_LANES):
-                lanes[k] = load_f32(row[k])
-            for j0 in range(_LANES, body, _LANES):
-                chunk = row[j0:j0 + _LANES]
-                for k in range(_LANES):
-                    lanes[k] = max(lanes[k], load_f32(chunk[k]))
-            for k in range(_LANES):
-                top = max(top, lanes[k])
-        for j in range(body, cols):
-            top = max(top, load_f32(row[j]))
+        top = row_maximum(row, lanes)
         j = 0
         while j < cols - 1 and load_f32(row[j]) != top:  # bounded: a NaN maximum equals nothing
             j += 1
