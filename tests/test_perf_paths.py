@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from vmatcher_hloc import load_model
 from vmatcher_hloc.config import CoarseMatchingConfig, FineMatchingConfig, get_config
-from vmatcher_hloc.model.backbone import VGGBackbone
+from vmatcher_hloc.model.backbone import VGGBackbone, first_block_kernel
 from vmatcher_hloc.model.blocks import Block, use_fused_add_norm
 from vmatcher_hloc.model.coarse import CoarseMatching
 from vmatcher_hloc.model.common import conv_act, conv_add, conv_float_output, join_halves, map_pair
@@ -446,20 +446,70 @@ def test_backbone_fused_equals_unfused() -> None:
 
 
 @pytest.mark.parametrize("train", [False, True])
-def test_backbone_first_block_runs_in_float32_under_bf16_autocast(train: bool) -> None:
-    """block_1 sees the float32 image and returns float32 (its output is then rounded by block_2's bf16
-    conv only): the bf16 rounding there cost 0.06 homography AUC@3 with the shipped weights."""
+def test_backbone_first_block_runs_in_float32_under_bf16_autocast(train: bool, monkeypatch) -> None:
+    """block_1 computes in float32 and its result is rounded to bf16 once (by block_2's bf16 conv, or by
+    the inference kernel's store): the bf16 rounding of its *inputs* cost 0.06 homography AUC@3 with the
+    shipped weights."""
+    from vmatcher_hloc.model import backbone as backbone_module
+
     torch.manual_seed(0)
     backbone = VGGBackbone().train(train)
     if not train:
         backbone.eval().fuse()
     seen = {}
     backbone.block_1.register_forward_hook(lambda mod, args, out: seen.update(inp=args[0].dtype, out=out.dtype))
+    kernel_dtypes = []
+    original = backbone_module.first_block_kernel
+    monkeypatch.setattr(backbone_module, "first_block_kernel",
+                        lambda conv, x, dtype: (kernel_dtypes.append((x.dtype, dtype)), original(conv, x, dtype))[1])
     image = torch.rand(1, 1, 64, 48).contiguous(memory_format=torch.channels_last)
     with torch.set_grad_enabled(train), torch.autocast(**BF16):
         out = backbone(image)
-    assert seen == {"inp": torch.float32, "out": torch.float32}
+    if train or not HAS_NUMBA:
+        assert seen == {"inp": torch.float32, "out": torch.float32}
+    else:  # the kernel reads the float32 image and sums in float32
+        assert kernel_dtypes == [(torch.float32, torch.bfloat16)] and not seen
     assert out["feats_x1"].dtype == torch.bfloat16  # the other blocks stay bf16
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+@pytest.mark.parametrize("size", [(64, 48), (40, 72), (33, 21)])
+def test_first_block_kernel_equals_the_fused_conv(size: tuple[int, int]) -> None:
+    """float32: oneDNN's conv + ReLU up to summation order; bf16: that float32 result rounded once."""
+    torch.manual_seed(1)
+    backbone = VGGBackbone().eval()
+    backbone.fuse()
+    conv = backbone.block_1.layer
+    image = torch.rand(2, 1, *size)
+    with torch.no_grad():
+        ref = F.relu(F.conv2d(image.double(), conv.weight.double(), conv.bias.double(), 2, 1))
+        got = first_block_kernel(conv, image, torch.float32)
+        got_bf16 = first_block_kernel(conv, image, torch.bfloat16)
+    assert got.shape == ref.shape and got.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(got.double(), ref, rtol=0, atol=1e-5)
+    rounded = got.bfloat16()
+    assert got_bf16.dtype == torch.bfloat16 and (got_bf16 == rounded).float().mean() > 0.999
+    torch.testing.assert_close(got_bf16.float(), rounded.float(), rtol=2 ** -7, atol=0)
+    with torch.enable_grad():
+        assert first_block_kernel(conv, image, torch.float32) is None  # autograd: the module's conv
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+def test_first_block_kernel_failure_falls_back_to_the_conv(monkeypatch, caplog) -> None:
+    from vmatcher_hloc.model import _backbone_numba, backbone as backbone_module
+
+    monkeypatch.setattr(backbone_module._NUMBA, "failed", False)
+    monkeypatch.setattr(backbone_module._NUMBA, "module", None)
+    monkeypatch.setattr(_backbone_numba, "conv3x3_s2_relu", lambda *a: (_ for _ in ()).throw(RuntimeError("boom")))
+    torch.manual_seed(2)
+    backbone = VGGBackbone().eval()
+    backbone.fuse()
+    image = torch.rand(1, 1, 32, 40)
+    with torch.no_grad(), caplog.at_level("WARNING"):
+        got = [backbone(image)["feats_x1"] for _ in range(2)]
+        ref = backbone.block_3(backbone.block_2(F.relu(backbone.block_1.layer(image))))
+    assert all(torch.equal(g, ref) for g in got)
+    assert caplog.text.count("the numba kernel failed") == 1 and backbone_module._NUMBA.failed
 
 
 def test_bf16_matches_stay_close_to_fp32() -> None:
