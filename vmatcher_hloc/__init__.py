@@ -7,13 +7,10 @@
 
 __version__ = "0.1.0"
 
-import os as _os
-import sys as _sys
+from . import runtime as _runtime
 
-if "torch" not in _sys.modules:  # only effective before torch's OpenMP runtime starts; the user's value wins
-    # torch and numba (the scan kernel) each bring an OpenMP runtime; spinning idle workers starve each
-    # other on small CPUs (measured 2-4x slower forwards on 2 cores)
-    _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+_runtime.set_omp_passive_wait()  # before torch starts OpenMP
+_runtime.tune_malloc()
 
 from .api import Matcher, load_model, load_model_from_checkpoint  # noqa: E402
 from .config import VMatcherConfig, get_config  # noqa: E402
