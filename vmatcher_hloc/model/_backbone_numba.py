@@ -35,6 +35,7 @@ def conv3x3_s2_relu_rows(padded, weight, bias, out, r0, r1):
                        + v8 * weight[8, c])
                 store_f32(out, (b, i, j, c), max(acc, np.float32(0.0)))
 
+
 def conv3x3_s2_relu(padded: np.ndarray, weight: np.ndarray, bias: np.ndarray, out: np.ndarray,
                     threads: int) -> None:
     run_split(conv3x3_s2_relu_rows, out.shape[0] * out.shape[1], threads, padded, weight, bias, out)
