@@ -4,7 +4,8 @@
    random homographies: corner-error AUC@3/5/10 px of RANSAC homographies from VMatcher matches vs OpenCV
    SIFT (ratio test 0.8), both with the same estimator (OpenCV RANSAC, 3 px).
 2. Middlebury motorcycle (scikit-image): fraction of VMatcher matches within 1/3 px (and 1 px) of the
-   ground-truth disparity (x_right = x_left - d, y_right = y_left), SIFT for reference.
+   ground-truth disparity (x_right = x_left - d, y_right = y_left), SIFT for reference; also for VMatcher's
+   matches of highest confidence, as many as SIFT found (an equal-count comparison).
 
     python benchmarks/bench_homography.py [--weights PATH] [--pairs 100] [--size 256] [--output out.json]
 """
@@ -112,9 +113,11 @@ def motorcycle_benchmark(matcher) -> dict:
     g1 = cv2.cvtColor(right[:h, :w], cv2.COLOR_RGB2GRAY)
     disp = disp[:h, :w].astype(np.float64)
     t0, t1 = (torch.from_numpy(g).float()[None] / 255 for g in (g0, g1))
-    k0, k1, _ = vmatcher_matches(matcher, t0, t1)
+    k0, k1, scores = vmatcher_matches(matcher, t0, t1)
     p0, p1 = sift_matches(g0, g1)
-    return {"size": [h, w], "vmatcher": _disparity_stats(k0, k1, disp), "sift": _disparity_stats(p0, p1, disp)}
+    top = np.argsort(-scores, kind="stable")[:len(p0)]  # as many matches as SIFT, by confidence
+    return {"size": [h, w], "vmatcher": _disparity_stats(k0, k1, disp), "sift": _disparity_stats(p0, p1, disp),
+            "vmatcher_top_sift_count": _disparity_stats(k0[top], k1[top], disp)}
 
 
 def main() -> None:
@@ -145,9 +148,9 @@ def main() -> None:
                   f"{v['median_corner_error']:.2f} px  matches {v['mean_matches']:.0f}  {v['seconds_per_pair']:.2f} s/pair")
     m = result["motorcycle"]
     print(f"Middlebury motorcycle {m['size'][1]}x{m['size'][0]}:")
-    for k in ("vmatcher", "sift"):
+    for k, label in (("vmatcher", "vmatcher"), ("vmatcher_top_sift_count", "vmatcher, top by score"), ("sift", "sift")):
         v = m[k]
-        print(f"  {k:9s} {v['matches']} matches, within 1/3 px {v['within_1/3px']:.3f}, within 1 px "
+        print(f"  {label:9s} {v['matches']} matches, within 1/3 px {v['within_1/3px']:.3f}, within 1 px "
               f"{v['within_1px']:.3f}, median error {v['median_error']:.2f} px")
     if args.output:
         Path(args.output).write_text(json.dumps(result, indent=1))
