@@ -7,7 +7,8 @@
    ground-truth disparity (x_right = x_left - d, y_right = y_left), SIFT for reference; also for VMatcher's
    matches of highest confidence, as many as SIFT found (an equal-count comparison).
 
-    python benchmarks/bench_homography.py [--weights PATH] [--pairs 100] [--size 256] [--output out.json]
+    python benchmarks/bench_homography.py [--weights PATH] [--pairs 100] [--size 256] [--subpixel MODE]
+        [--output out.json]
 """
 
 from __future__ import annotations
@@ -129,17 +130,21 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=777, help="differs from the training validation seed")
     parser.add_argument("--estimator", choices=["opencv", "poselib"], default="opencv")
     parser.add_argument("--precision", default="fp32")
+    parser.add_argument("--subpixel", choices=["reference", "softargmax"],
+                        help="sub-pixel refinement (default: the one the weights record, else reference)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--output")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     from vmatcher_hloc.api import load_model
 
-    matcher = load_model("vmatcher-t", weights=args.weights, device="cpu", precision=args.precision)
-    result = {"weights": args.weights, "precision": args.precision,
+    extra = {"subpixel": args.subpixel} if args.subpixel else {}
+    matcher = load_model("vmatcher-t", weights=args.weights, device="cpu", precision=args.precision, **extra)
+    result = {"weights": args.weights, "precision": args.precision, "subpixel": matcher.net.config.fine.subpixel,
               "homography": [homography_benchmark(matcher, args.config, args.pairs, s, args.seed, args.estimator)
                              for s in args.size],
               "motorcycle": motorcycle_benchmark(matcher)}
+    print(f"vmatcher-t weights {args.weights}, {args.precision}, sub-pixel refinement: {result['subpixel']}")
     for r in result["homography"]:
         print(f"held-out homographies, {r['pairs']} pairs at {r['size']}px ({r['estimator']} RANSAC 3 px):")
         for k in ("vmatcher", "sift"):

@@ -15,11 +15,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from .checkpoint import detect_variant, load_weights, read_state_dict
+from .checkpoint import detect_variant, load_weights, read_checkpoint, read_state_dict
 from .config import PRESETS, get_config
 from .errors import CheckpointError
 from .images import ImageLike, load_grayscale, prepare, to_original
 from .model import VMatcher
+from .model.fine import SUBPIXEL_MODES
 from .precision import PRECISIONS, cpu_has_fast_bf16, resolve_precision  # noqa: F401 (public)
 from .weights import resolve_weights
 
@@ -92,7 +93,8 @@ class Matcher:
                 "time": elapsed, "sizes": [p.original_size for p in prepared]}
 
     def __repr__(self) -> str:
-        return f"Matcher({self.name}, weights={self.weights}, device={self.device}, precision={self.precision})"
+        return (f"Matcher({self.name}, weights={self.weights}, device={self.device}, precision={self.precision}, "
+                f"subpixel={self.net.config.fine.subpixel})")
 
 
 def _describe(image: ImageLike, default: str) -> str:
@@ -111,14 +113,18 @@ def load_model(name: str = "vmatcher-t", weights: str | os.PathLike | None = Non
     ``weights``: None -> the weights shipped with the package for this model (random init with a loud
     warning when there are none), ``"official"`` -> the official checkpoint (cache, then download), or a
     checkpoint path (official Lightning format or a bare state_dict). ``opt`` selects Opt matching.
-    ``overrides`` set config fields by name, e.g. ``thr=0.0, border_rm=0``.
+    ``overrides`` set config fields by name, e.g. ``thr=0.0, border_rm=0``. Weights written by this
+    project's trainer record their sub-pixel refinement (``subpixel``), which applies unless overridden.
     """
     dev = resolve_device(device)
     prec = resolve_precision(precision, dev)
     path = resolve_weights(name, weights)
-    state = read_state_dict(path) if path is not None else None
+    checkpoint = read_checkpoint(path) if path is not None else None
+    state = checkpoint.state if checkpoint is not None else None
     if state is not None and name not in PRESETS:
         raise ValueError(f"unknown model {name!r}; choose one of {', '.join(PRESETS)}")
+    if checkpoint is not None and "subpixel" not in overrides and checkpoint.meta.get("subpixel"):
+        overrides["subpixel"] = checkpoint.meta["subpixel"]  # the refinement these weights were trained for
     net = VMatcher(get_config(name, opt=opt, **overrides))
     if state is None:
         message = RANDOM_INIT_WARNING.format(name=name)
@@ -181,13 +187,16 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", default=None, help="checkpoint path, 'official', or omitted for shipped")
     parser.add_argument("--opt", action="store_true", help="Opt matching (thresholded logits)")
     parser.add_argument("--precision", default="auto", choices=PRECISIONS)
+    parser.add_argument("--subpixel", choices=SUBPIXEL_MODES,
+                        help="sub-pixel refinement (default: the one the weights record, else reference)")
     parser.add_argument("--device", default="auto")
 
 
 def model_from_args(args: argparse.Namespace) -> Matcher:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the logger already reports random weights
-        return load_model(args.model, args.weights, args.device, args.precision, args.opt)
+        extra = {"subpixel": args.subpixel} if getattr(args, "subpixel", None) else {}
+        return load_model(args.model, args.weights, args.device, args.precision, args.opt, **extra)
 
 
 def _cmd_match_pair(args: argparse.Namespace) -> int:

@@ -79,6 +79,9 @@ class FineMatchingConfig:
     fine_window_size: int = 8
     local_regress_temperature: float = 10.0
     local_regress_slicedim: int = 8
+    # sub-pixel step for image 1: "reference" = the 3x3 soft-argmax of stage 2 (spec §5.11, parity default);
+    # "softargmax" = a 3x3 soft-argmax of the stage-1 logits centred on the stage-1 match (no parameters)
+    subpixel: str = "reference"
 
 
 @dataclass

@@ -41,6 +41,7 @@ def evaluate(result: dict[str, Any], disparity: np.ndarray) -> dict[str, float]:
     n_valid = int(valid.sum())
     return {
         "matches": len(errors), "with_gt": n_valid,
+        "within_1/3px": float((errors[valid] < 1 / 3).mean()) if n_valid else float("nan"),
         "within_1px": float((errors[valid] <= 1).mean()) if n_valid else float("nan"),
         "within_3px": float((errors[valid] <= 3).mean()) if n_valid else float("nan"),
         "median_error_px": float(np.median(errors[valid])) if n_valid else float("nan"),
@@ -60,10 +61,12 @@ def run_demo(args: argparse.Namespace) -> int:
     stats = evaluate(result, disparity)
     errors = stats.pop("errors")
     print(f"Middlebury motorcycle (scikit-image), {left.shape[1]}x{left.shape[0]} px, model {matcher.name}, "
-          f"weights: {matcher.weights}, precision {matcher.precision} on {matcher.device}")
+          f"weights: {matcher.weights}, precision {matcher.precision} on {matcher.device}, "
+          f"sub-pixel refinement: {matcher.net.config.fine.subpixel}")
     print(f"  matches: {stats['matches']}  (with valid GT disparity: {stats['with_gt']})")
     print(f"  time: {result['time'] * 1000:.0f} ms per pair (network forward, after one warm-up run)")
-    print(f"  within 1 px of GT: {stats['within_1px']:.1%}   within 3 px: {stats['within_3px']:.1%}   "
+    print(f"  within 1/3 px of GT: {stats['within_1/3px']:.1%}   within 1 px: {stats['within_1px']:.1%}   "
+          f"within 3 px: {stats['within_3px']:.1%}   "
           f"median error: {stats['median_error_px']:.2f} px")
     if matcher.weights == "random":
         print("  NOTE: random weights - these numbers only show the plumbing works.")

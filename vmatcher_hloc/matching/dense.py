@@ -125,6 +125,7 @@ VARIANTS = {"b": "vmatcher-b", "t": "vmatcher-t", "vmatcher-b": "vmatcher-b", "v
 
 DEFAULT_MODEL_CONF = {"name": "vmatcher", "weights": "B", "checkpoint": None, "opt": False,
                       "match_threshold": None, "max_num_matches": None, "border_rm": None,
+                      "subpixel": None,  # None: what the weights record, else "reference" / "softargmax"
                       "precision": "fp32", "device": "auto"}
 
 
@@ -165,6 +166,8 @@ class VMatcherDense(torch.nn.Module):
             overrides["thr"] = float(self.conf["match_threshold"])
         if self.conf.get("border_rm") is not None:
             overrides["border_rm"] = int(self.conf["border_rm"])
+        if self.conf.get("subpixel") is not None:
+            overrides["subpixel"] = str(self.conf["subpixel"])
         self.matcher = load_model(name, weights, device=self.conf.get("device") or "auto",
                                   precision=self.conf.get("precision") or "fp32",
                                   opt=bool(self.conf.get("opt")), **overrides)

@@ -194,28 +194,70 @@ def _pixel_offsets(window: int, device: torch.device) -> torch.Tensor:
     return torch.stack([k % window, torch.div(k, window, rounding_mode="floor")], 1).float() - window // 2 + 0.5
 
 
+SUBPIXEL_MODES = ("reference", "softargmax")
+
+
+def window_softargmax(grid: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+    """Soft-argmax (x, y) in pixels over the 3x3 neighbourhood *centred* on (rows, cols) of ``grid``
+    (P, H, W) of logits, at temperature 1: the logits' own scale (they feed the stage-1 dual softmax).
+    The centre must not touch the grid border."""
+    d = torch.arange(-1, 2, device=grid.device)
+    ids = torch.arange(len(grid), device=grid.device)[:, None, None]
+    local = grid[ids, rows[:, None, None] + d[None, :, None], cols[:, None, None] + d[None, None, :]]
+    heat = local.float().reshape(-1, 9).softmax(-1).reshape(-1, 3, 3)
+    d = d.float()
+    return torch.stack([(heat.sum(1) * d).sum(-1), (heat.sum(2) * d).sum(-1)], dim=-1)
+
+
 class FineMatching(nn.Module):
-    """No parameters. Stage 1 picks a pixel pair in the windows; stage 2 refines image 1 sub-pixel."""
+    """No parameters. Stage 1 picks a pixel pair in the windows; stage 2 refines image 1 sub-pixel (the
+    reference's 3x3 soft-argmax, or with ``subpixel="softargmax"`` one of stage 1's logits centred on its match)."""
 
     def __init__(self, cfg: FineMatchingConfig, block: int = 512):
         super().__init__()
+        if cfg.subpixel not in SUBPIXEL_MODES:
+            raise ValueError(f"unknown subpixel mode {cfg.subpixel!r}; choose one of {', '.join(SUBPIXEL_MODES)}")
         self.cfg = cfg
         self.block = block  # matches per block in the inference path (bounds the (M, 64, 100) temporaries)
 
-    def similarities(self, win0: torch.Tensor, win1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> conf_matrix_f (M, WW, WW): dual softmax cropped to image 1's central window, and
-        sim_matrix_ff (M, WW, (W+2)^2): the last ``slicedim`` channels' similarity for stage 2."""
+    def similarities(self, win0: torch.Tensor, win1: torch.Tensor) -> dict[str, torch.Tensor]:
+        """-> ``conf_matrix_f`` (M, WW, WW): dual softmax cropped to image 1's central window,
+        ``sim_matrix_ff`` (M, WW, (W+2)^2): the last ``slicedim`` channels' similarity for stage 2, and
+        ``sim_matrix_f`` (M, WW, (W+2)^2): the stage-1 logits (for the soft-argmax sub-pixel loss)."""
         d = self.cfg.local_regress_slicedim
         sim_ff = torch.bmm(win0[..., -d:], (win1[..., -d:] / d ** 0.5).transpose(1, 2)).float()
-        return self._conf_f(win0, win1), sim_ff
+        sim_f = self.pixel_similarity(win0, win1)
+        return {"conf_matrix_f": self._crop_dual_softmax(sim_f), "sim_matrix_ff": sim_ff, "sim_matrix_f": sim_f}
 
-    def _conf_f(self, win0: torch.Tensor, win1: torch.Tensor) -> torch.Tensor:
-        m, ww, c = win0.shape
-        w, d = self.cfg.fine_window_size, self.cfg.local_regress_slicedim
+    def pixel_similarity(self, win0: torch.Tensor, win1: torch.Tensor) -> torch.Tensor:
+        """Stage-1 similarities (M, W*W, (W+2)^2) in fp32, the logits of ``conf_matrix_f``."""
+        c, d = win0.shape[-1], self.cfg.local_regress_slicedim
         f0, f1 = win0[..., :-d] / c ** 0.5, win1[..., :-d] / c ** 0.5  # divided by sqrt(C), not sqrt(C - d) (quirk)
-        sim_f = torch.bmm(f0, f1.transpose(1, 2)).float()
+        return torch.bmm(f0, f1.transpose(1, 2)).float()
+
+    def _crop_dual_softmax(self, sim_f: torch.Tensor) -> torch.Tensor:
+        m, ww, _ = sim_f.shape
+        w = self.cfg.fine_window_size
         conf_f = sim_f.softmax(1) * sim_f.softmax(2)
         return conf_f.reshape(m, ww, w + 2, w + 2)[..., 1:-1, 1:-1].reshape(m, ww, ww)
+
+    def _conf_f(self, win0: torch.Tensor, win1: torch.Tensor) -> torch.Tensor:
+        return self._crop_dual_softmax(self.pixel_similarity(win0, win1))
+
+    def softargmax_offsets(self, win0: torch.Tensor, win1: torch.Tensor, idx_l: torch.Tensor,
+                           idx_r: torch.Tensor) -> torch.Tensor:
+        """``subpixel="softargmax"``: (M, 2) offsets in [-1, 1] px of image 1's stage-1 pixel ``idx_r``, the
+        soft-argmax of the stage-1 logits of image 0's pixel ``idx_l`` over the 3x3 centred on it (the padded
+        10x10 window gives every central pixel its neighbours)."""
+        m, w = len(win0), self.cfg.fine_window_size
+        if m == 0:
+            return win0.new_zeros(0, 2, dtype=torch.float32)
+        c, d = win0.shape[-1], self.cfg.local_regress_slicedim
+        with torch.autocast(win0.device.type, enabled=False):
+            rows = win0[torch.arange(m, device=win0.device), idx_l, :-d].float() / c ** 0.5
+            sim = torch.bmm(rows[:, None], (win1[..., :-d].float() / c ** 0.5).transpose(1, 2))
+        grid = sim.reshape(m, w + 2, w + 2)
+        return window_softargmax(grid, torch.div(idx_r, w, rounding_mode="floor") + 1, idx_r % w + 1)
 
     def _stage1_blocks(self, win0: torch.Tensor, win1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Inference: the stage-1 argmax (M,) of conf_matrix_f, built ``block`` matches at a time, and the
@@ -281,7 +323,8 @@ class FineMatching(nn.Module):
                 out.update(conf_matrix_f=win0.new_zeros(0, ww, ww), sim_matrix_ff=win0.new_zeros(0, ww, (w + 2) ** 2))
             return out
         if return_matrices:
-            conf_f, sim_ff = self.similarities(win0, win1)
+            sims = self.similarities(win0, win1)
+            conf_f, sim_ff = sims["conf_matrix_f"], sims["sim_matrix_ff"]
             idx = conf_f.reshape(m, -1).argmax(dim=-1)
         else:
             idx, sim_ff = self._stage1_blocks(win0, win1)
@@ -289,8 +332,11 @@ class FineMatching(nn.Module):
         offsets = _pixel_offsets(w, win0.device)
         stage1_0 = mkpts0_c + offsets[idx_l] * scale0
         stage1_1 = mkpts1_c + offsets[idx_r] * scale1
-        expectation = self.local_expectation(sim_ff, idx_l if return_matrices else torch.zeros_like(idx_l), idx_r)
-        mkpts1_f = stage1_1 + expectation * (3 // 2) * scale1
+        if self.cfg.subpixel == "softargmax":
+            mkpts1_f = stage1_1 + self.softargmax_offsets(win0, win1, idx_l, idx_r) * scale1
+        else:
+            expectation = self.local_expectation(sim_ff, idx_l if return_matrices else torch.zeros_like(idx_l), idx_r)
+            mkpts1_f = stage1_1 + expectation * (3 // 2) * scale1
         out = {"mkpts0_c": stage1_0, "mkpts1_c": stage1_1, "mkpts0_f": stage1_0, "mkpts1_f": mkpts1_f,
                "idx_l": idx_l[:, None], "idx_r": idx_r[:, None]}
         if return_matrices:

@@ -34,7 +34,9 @@ def export_weights(ckpt_path: str | Path, out_path: str | Path, dtype: str = "fl
     meta = {"source": "vmatcher-hloc training", "model": cfg.get("model"), "global_step": ckpt.get("global_step"),
             "samples": info.get("samples"), "wall_hours": round(float(info.get("wall_seconds", 0)) / 3600, 3),
             "data": cfg.get("data", {}), "optim": cfg.get("optim", {}), "precision": cfg.get("precision"),
-            "val": info.get("val")}
+            "val": info.get("val"),
+            # how the weights were trained to refine sub-pixel; load_model applies it unless told otherwise
+            "subpixel": (cfg.get("model_overrides") or {}).get("subpixel", "reference")}
     meta = json.loads(json.dumps(meta, default=str))
     return save_state_dict(ckpt["state_dict"], out_path, meta=meta, dtype=getattr(torch, dtype))
 

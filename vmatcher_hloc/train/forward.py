@@ -63,7 +63,7 @@ def sample_fine_training_matches(pred: dict, spv: dict, n_pairs: int, num_cells:
 
 def training_forward(net, batch: dict, train_coarse_percent: float | None = None,
                      pad_num_gt_min: int | None = None) -> tuple[dict, dict, dict]:
-    """-> (out with ``conf_matrix``, ``conf_matrix_f``, ``sim_matrix_ff`` and the fine ids; coarse
+    """-> (out with ``conf_matrix``, ``conf_matrix_f``, ``sim_matrix_ff``, ``sim_matrix_f`` and the fine ids; coarse
     supervision; fine supervision)."""
     cfg = net.config.coarse
     enc = net.encode(batch["image0"], batch["image1"], *(valid_region(batch.get(k), k) for k in ("mask0", "mask1")))
@@ -78,10 +78,9 @@ def training_forward(net, batch: dict, train_coarse_percent: float | None = None
         cfg.train_coarse_percent if train_coarse_percent is None else train_coarse_percent,
         cfg.train_pad_num_gt_min if pad_num_gt_min is None else pad_num_gt_min)
     win0, win1 = net.fine_windows(enc, ids["b_ids"], ids["i_ids"], ids["j_ids"])
-    conf_f, sim_ff = net.fine_matching.similarities(win0, win1)
+    sims = net.fine_matching.similarities(win0, win1)
     fspv = fine_supervision(batch, ids["b_ids"], ids["i_ids"], ids["j_ids"], hw0_c, hw1_c)
-    out = {"conf_matrix": conf, "conf_matrix_f": conf_f, "sim_matrix_ff": sim_ff, "num_pred": len(pred["b_ids"]),
-           "hw0_c": hw0_c, "hw1_c": hw1_c, **ids}
+    out = {"conf_matrix": conf, **sims, "num_pred": len(pred["b_ids"]), "hw0_c": hw0_c, "hw1_c": hw1_c, **ids}
     return out, spv, fspv
 
 

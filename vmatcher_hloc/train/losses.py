@@ -4,6 +4,10 @@
   only (sparse supervision), times the overlap weight (and the padding weight if any), mean over matches.
 - L_f1: the same focal loss on the pixel-level matrix ``conf_matrix_f`` (M, 64, 64) at ground-truth pixels.
 - L_f2: squared L2 between the 3x3 soft-argmax of ``sim_matrix_ff`` and the sub-pixel ground truth.
+
+Not in the reference, off by default (``subpixel_weight = 0``): L_s, squared L2 between the 3x3 soft-argmax
+of the stage-1 logits centred on each ground-truth pixel (``FineMatchingConfig.subpixel = "softargmax"``)
+and the sub-pixel ground truth. It trains no extra parameter, so the weights stay interchangeable.
 """
 
 from __future__ import annotations
@@ -12,6 +16,8 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+
+from ..model.fine import window_softargmax
 
 
 @dataclass
@@ -24,6 +30,7 @@ class LossConfig:
     fine_correct_thr: float = 1.0
     local_regress_temperature: float = 10.0
     window: int = 8
+    subpixel_weight: float = 0.0  # L_s (not in the reference); needs ``sim_matrix_f`` in the outputs
 
 
 def focal_positive(p: torch.Tensor, alpha: float = 0.25, gamma: float = 2.0) -> torch.Tensor:
@@ -85,6 +92,18 @@ def local_loss(sim_matrix_ff: torch.Tensor, fspv: dict, cfg: LossConfig = LossCo
     return ((expec - gt[correct]) ** 2).sum(-1).mean()
 
 
+def subpixel_loss(sim_matrix_f: torch.Tensor, fspv: dict, cfg: LossConfig = LossConfig()) -> torch.Tensor:
+    """L_s: the soft-argmax of the stage-1 logits ``sim_matrix_f`` (M, W*W, (W+2)^2) over the 3x3 centred on
+    each ground-truth pixel vs its sub-pixel ground truth, mean squared L2 over the ground-truth pixels."""
+    m, i = fspv["f_m_ids"], fspv["f_i_ids"]
+    if len(m) == 0:
+        return sim_matrix_f.float().sum() * 0.0
+    w = cfg.window
+    grid = sim_matrix_f[m, i].reshape(-1, w + 2, w + 2)
+    expec = window_softargmax(grid, fspv["f_j_di"] + 1, fspv["f_j_dj"] + 1)
+    return ((expec - fspv["expec_f_gt"].float()) ** 2).sum(-1).mean()
+
+
 def total_loss(out: dict, spv: dict, fspv: dict, cfg: LossConfig = LossConfig(),
                mask0: torch.Tensor | None = None,
                mask1: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
@@ -93,5 +112,9 @@ def total_loss(out: dict, spv: dict, fspv: dict, cfg: LossConfig = LossConfig(),
     lf = fine_loss(out["conf_matrix_f"], fspv, cfg)
     ll = local_loss(out["sim_matrix_ff"], fspv, cfg)
     loss = cfg.coarse_weight * lc + cfg.fine_weight * lf + cfg.local_weight * ll
-    return loss, {"loss": float(loss.detach()), "loss_c": float(lc.detach()), "loss_f": float(lf.detach()),
-                  "loss_l": float(ll.detach())}
+    scalars = {"loss_c": float(lc.detach()), "loss_f": float(lf.detach()), "loss_l": float(ll.detach())}
+    if cfg.subpixel_weight:
+        ls = subpixel_loss(out["sim_matrix_f"], fspv, cfg)
+        loss = loss + cfg.subpixel_weight * ls
+        scalars["loss_s"] = float(ls.detach())
+    return loss, {"loss": float(loss.detach()), **scalars}

@@ -346,9 +346,13 @@ class Trainer:
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: setattr(self, "_stop", True))
         csv_path = self.run_dir / "train_log.csv"
-        columns = ["step", "samples", "wall_hours", "lr", "loss", "loss_c", "loss_f", "loss_l", "grad_norm",
-                   "num_gt", "num_pred", "steps_per_s", "skipped"]
-        new = not csv_path.exists()
+        columns = ["step", "samples", "wall_hours", "lr", "loss", "loss_c", "loss_f", "loss_l",
+                   *(["loss_s"] if self.loss_cfg.subpixel_weight else []), "grad_norm", "num_gt", "num_pred",
+                   "steps_per_s", "skipped"]
+        new = not csv_path.exists() or csv_path.stat().st_size == 0
+        if not new:  # a resumed run keeps the columns its log started with
+            with open(csv_path, newline="") as f:
+                columns = next(csv.reader(f))
         csv_file = open(csv_path, "a", newline="")
         writer = csv.DictWriter(csv_file, fieldnames=columns)
         if new:
