@@ -14,10 +14,11 @@ from vmatcher_hloc.model.fine import FineMatching, window_softargmax
 from vmatcher_hloc.train.losses import LossConfig, subpixel_loss, total_loss
 
 
-def _logits(right: float, down: float, r: int = 4, c: int = 5) -> torch.Tensor:
-    """A 10x10 grid of -50 with 0 at (r, c), ``log(right)`` at (r, c + 1) and ``log(down)`` at (r + 1, c)."""
-    g = torch.full((10, 10), -50.0)
-    g[r, c], g[r, c + 1], g[r + 1, c] = 0.0, math.log(right), math.log(down)
+def _logits(right: float, down: float, r: int = 4, c: int = 5, temperature: float = 10.0) -> torch.Tensor:
+    """Logits whose softmax at ``temperature`` weighs (r, c) 1, (r, c + 1) ``right``, (r + 1, c) ``down``
+    and every other cell ~0."""
+    g = torch.full((10, 10), -1e4)
+    g[r, c], g[r, c + 1], g[r + 1, c] = 0.0, temperature * math.log(right), temperature * math.log(down)
     return g
 
 
@@ -27,9 +28,15 @@ def test_softargmax_is_centred_on_the_match() -> None:
     torch.testing.assert_close(out, torch.tensor([[1 / 3, 1 / 3]]), atol=1e-6, rtol=0)
     out = window_softargmax(_logits(3.0, 1e-20)[None], torch.tensor([4]), torch.tensor([5]))
     torch.testing.assert_close(out, torch.tensor([[0.75, 0.0]]), atol=1e-6, rtol=0)
-    peak = torch.full((1, 10, 10), -50.0)
+    peak = torch.full((1, 10, 10), -1e4)
     peak[0, 4, 5] = 0.0
     assert window_softargmax(peak, torch.tensor([4]), torch.tensor([5])).abs().max() < 1e-12
+    # the temperature divides the logits: a gap of 10 ln 2 weighs 1 : 1/2 at 10, 1 : 1/1024 at 1
+    g = torch.full((1, 10, 10), -1e4)
+    g[0, 4, 5], g[0, 4, 6] = 0.0, -10 * math.log(2)
+    at10 = window_softargmax(g, torch.tensor([4]), torch.tensor([5]))
+    at1 = window_softargmax(g, torch.tensor([4]), torch.tensor([5]), temperature=1.0)
+    assert float(at10[0, 0]) == pytest.approx(1 / 3, abs=1e-6) and float(at1[0, 0]) == pytest.approx(1 / 1025, abs=1e-6)
 
 
 def test_unknown_mode_is_refused() -> None:
@@ -42,7 +49,7 @@ def test_softargmax_mode_same_in_both_paths_and_equal_to_the_window_expectation(
     stage-1 keypoint plus the soft-argmax of row idx_l of the stage-1 logits around idx_r."""
     torch.manual_seed(0)
     fm = FineMatching(FineMatchingConfig(subpixel="softargmax"), block=3)
-    win0, win1 = torch.randn(7, 64, 64), torch.randn(7, 100, 64)
+    win0, win1 = 4 * torch.randn(7, 64, 64), 4 * torch.randn(7, 100, 64)  # logits of a few units
     k0, k1 = torch.rand(7, 2) * 100, torch.rand(7, 2) * 100
     full = fm(win0, win1, k0, k1, return_matrices=True)
     fast = fm(win0, win1, k0, k1, return_matrices=False)
@@ -63,7 +70,7 @@ def _fspv(gt: torch.Tensor) -> dict:
 
 
 def test_subpixel_loss_zero_at_the_truth_larger_elsewhere() -> None:
-    sim = torch.full((1, 64, 100), -50.0)
+    sim = torch.full((1, 64, 100), -1e4)
     sim[0, 3] = _logits(1.0, 1.0).flatten()  # GT pixel (3, 4) of the central crop = padded (4, 5)
     cfg = LossConfig(subpixel_weight=1.0)
     assert float(subpixel_loss(sim, _fspv(torch.tensor([[1 / 3, 1 / 3]])), cfg)) < 1e-12
@@ -75,7 +82,7 @@ def test_subpixel_loss_trains_the_logits() -> None:
     """Gradient steps on the logits alone move the soft-argmax onto the ground truth."""
     sim = torch.zeros(1, 64, 100, requires_grad=True)
     fspv = _fspv(torch.tensor([[0.3, -0.2]]))
-    opt = torch.optim.SGD([sim], lr=5.0)
+    opt = torch.optim.SGD([sim], lr=200.0)  # the temperature (10) scales the gradients down
     first = None
     for _ in range(200):
         opt.zero_grad()
@@ -90,7 +97,7 @@ def test_total_loss_adds_the_subpixel_term_only_when_weighted() -> None:
     fspv = _fspv(torch.tensor([[0.2, 0.2]]))
     spv = {"spv_b_ids": torch.tensor([0]), "spv_i_ids": torch.tensor([1]), "spv_j_ids": torch.tensor([1]),
            "spv_weight": torch.ones(1)}
-    sim = torch.full((1, 64, 100), -50.0)
+    sim = torch.full((1, 64, 100), -1e4)
     sim[0, 3] = _logits(1e-20, 1e-20).flatten()  # soft-argmax (0, 0)
     out = {"conf_matrix": torch.full((1, 4, 4), 0.25), "conf_matrix_f": torch.full((1, 64, 64), 1 / 64),
            "sim_matrix_ff": torch.zeros(1, 64, 100), "sim_matrix_f": sim}

@@ -80,7 +80,8 @@ class FineMatchingConfig:
     local_regress_temperature: float = 10.0
     local_regress_slicedim: int = 8
     # sub-pixel step for image 1: "reference" = the 3x3 soft-argmax of stage 2 (spec §5.11, parity default);
-    # "softargmax" = a 3x3 soft-argmax of the stage-1 logits centred on the stage-1 match (no parameters)
+    # "softargmax" = a 3x3 soft-argmax of the stage-1 logits centred on the stage-1 match, at the same
+    # temperature as stage 2 (no parameters)
     subpixel: str = "reference"
 
 

@@ -197,14 +197,17 @@ def _pixel_offsets(window: int, device: torch.device) -> torch.Tensor:
 SUBPIXEL_MODES = ("reference", "softargmax")
 
 
-def window_softargmax(grid: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+def window_softargmax(grid: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor,
+                      temperature: float = 10.0) -> torch.Tensor:
     """Soft-argmax (x, y) in pixels over the 3x3 neighbourhood *centred* on (rows, cols) of ``grid``
-    (P, H, W) of logits, at temperature 1: the logits' own scale (they feed the stage-1 dual softmax).
-    The centre must not touch the grid border."""
+    (P, H, W) of logits, softmax(logits / temperature). The centre must not touch the grid border.
+
+    With the stage-1 logits and the reference's stage-2 temperature (10), a peak sharp enough for the
+    dual softmax (a gap of a few logits) still leaves the 3x3 expectation free to move."""
     d = torch.arange(-1, 2, device=grid.device)
     ids = torch.arange(len(grid), device=grid.device)[:, None, None]
     local = grid[ids, rows[:, None, None] + d[None, :, None], cols[:, None, None] + d[None, None, :]]
-    heat = local.float().reshape(-1, 9).softmax(-1).reshape(-1, 3, 3)
+    heat = (local.float().reshape(-1, 9) / temperature).softmax(-1).reshape(-1, 3, 3)
     d = d.float()
     return torch.stack([(heat.sum(1) * d).sum(-1), (heat.sum(2) * d).sum(-1)], dim=-1)
 
@@ -247,7 +250,8 @@ class FineMatching(nn.Module):
     def softargmax_offsets(self, win0: torch.Tensor, win1: torch.Tensor, idx_l: torch.Tensor,
                            idx_r: torch.Tensor) -> torch.Tensor:
         """``subpixel="softargmax"``: (M, 2) offsets in [-1, 1] px of image 1's stage-1 pixel ``idx_r``, the
-        soft-argmax of the stage-1 logits of image 0's pixel ``idx_l`` over the 3x3 centred on it (the padded
+        soft-argmax (temperature ``local_regress_temperature``) of the stage-1 logits of image 0's pixel
+        ``idx_l`` over the 3x3 centred on it (the padded
         10x10 window gives every central pixel its neighbours)."""
         m, w = len(win0), self.cfg.fine_window_size
         if m == 0:
@@ -257,7 +261,8 @@ class FineMatching(nn.Module):
             rows = win0[torch.arange(m, device=win0.device), idx_l, :-d].float() / c ** 0.5
             sim = torch.bmm(rows[:, None], (win1[..., :-d].float() / c ** 0.5).transpose(1, 2))
         grid = sim.reshape(m, w + 2, w + 2)
-        return window_softargmax(grid, torch.div(idx_r, w, rounding_mode="floor") + 1, idx_r % w + 1)
+        return window_softargmax(grid, torch.div(idx_r, w, rounding_mode="floor") + 1, idx_r % w + 1,
+                                 self.cfg.local_regress_temperature)
 
     def _stage1_blocks(self, win0: torch.Tensor, win1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Inference: the stage-1 argmax (M,) of conf_matrix_f, built ``block`` matches at a time, and the

@@ -100,7 +100,7 @@ def subpixel_loss(sim_matrix_f: torch.Tensor, fspv: dict, cfg: LossConfig = Loss
         return sim_matrix_f.float().sum() * 0.0
     w = cfg.window
     grid = sim_matrix_f[m, i].reshape(-1, w + 2, w + 2)
-    expec = window_softargmax(grid, fspv["f_j_di"] + 1, fspv["f_j_dj"] + 1)
+    expec = window_softargmax(grid, fspv["f_j_di"] + 1, fspv["f_j_dj"] + 1, cfg.local_regress_temperature)
     return ((expec - fspv["expec_f_gt"].float()) ** 2).sum(-1).mean()
 
 
