@@ -140,6 +140,30 @@ def test_trainer_checkpoint_resume_and_export(tmp_path):
     assert t3.step == 4 and t3.samples == 4
 
 
+def test_trainer_with_the_softargmax_loss_logs_it_and_exports_the_mode(tmp_path):
+    import csv
+
+    from vmatcher_hloc.train import export_weights
+    from vmatcher_hloc.train.trainer import Trainer, load_config
+
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / f"im{k}.png"), _texture(seed=k))
+    overrides = [f"run_dir={tmp_path / 'run'}", "model_overrides={num_layers: 2, subpixel: softargmax}",
+                 "loss.subpixel_weight=1.0", "max_steps=2", f"data.sources=[{tmp_path}]", "data.holdout=[im2]",
+                 "data.val_pairs=0", "data.homography={size: [48, 48]}", "optim.batch_size=1",
+                 "optim.accumulation=1", "log_every_steps=1", "precision=fp32"]
+    t = Trainer(load_config(None, overrides))
+    assert t.net.config.fine.subpixel == "softargmax"
+    t.run()
+    rows = list(csv.DictReader(open(tmp_path / "run/train_log.csv")))
+    assert len(rows) == 2 and all(float(r["loss_s"]) > 0 for r in rows)
+    loss = float(rows[0]["loss"])
+    parts = sum(float(rows[0][k]) * w for k, w in (("loss_c", 1), ("loss_f", 1), ("loss_l", 0.25), ("loss_s", 1)))
+    assert abs(loss - parts) < 1e-3
+    out = export_weights(tmp_path / "run/last.ckpt", tmp_path / "w.pt")
+    assert torch.load(out, weights_only=True)["meta"]["subpixel"] == "softargmax"
+
+
 def test_trainer_runs_on_megadepth_layout(tmp_path):
     from vmatcher_hloc.train.trainer import Trainer, load_config
 
