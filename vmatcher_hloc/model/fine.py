@@ -199,8 +199,8 @@ SUBPIXEL_MODES = ("reference", "softargmax")
 
 def window_softargmax(grid: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor,
                       temperature: float = 10.0) -> torch.Tensor:
-    """Soft-argmax (x, y) in pixels over the 3x3 neighbourhood *centred* on (rows, cols) of ``grid``
-    (P, H, W) of logits, softmax(logits / temperature). The centre must not touch the grid border.
+    """Soft-argmax (x, y) in pixels over the 3x3 neighbourhood centred on (rows, cols) of ``grid``
+    (P, H, W) of logits, softmax(logits / temperature). Index -1 wraps to the last row/column.
 
     With the stage-1 logits and the reference's stage-2 temperature (10), a peak sharp enough for the
     dual softmax (a gap of a few logits) still leaves the 3x3 expectation free to move."""
@@ -301,15 +301,10 @@ class FineMatching(nn.Module):
         w = self.cfg.fine_window_size
         if m == 0:
             return sim_ff.new_zeros(0, 2)
-        delta = torch.arange(-1, 2, device=sim_ff.device)
-        rows = torch.div(idx_r, w, rounding_mode="floor")[:, None, None] + delta[None, :, None]
-        cols = (idx_r % w)[:, None, None] + delta[None, None, :]
-        grid = sim_ff.reshape(m, -1, w + 2, w + 2)
-        m_ids = torch.arange(m, device=sim_ff.device)[:, None, None]
-        local = grid[m_ids, idx_l[:, None, None], rows, cols].reshape(m, 9)
-        heat = (local / self.cfg.local_regress_temperature).softmax(-1).reshape(m, 3, 3)
-        d = delta.to(heat.dtype)
-        return torch.stack([(heat.sum(1) * d).sum(-1), (heat.sum(2) * d).sum(-1)], dim=1)
+        grid = sim_ff.reshape(m, -1, w + 2, w + 2)[torch.arange(m, device=sim_ff.device), idx_l]
+        # central-crop indices on the padded grid, no +1: centred one pixel up-left, -1 wraps (quirk)
+        return window_softargmax(grid, torch.div(idx_r, w, rounding_mode="floor"), idx_r % w,
+                                 self.cfg.local_regress_temperature)
 
     def forward(self, win0: torch.Tensor, win1: torch.Tensor, mkpts0_c: torch.Tensor, mkpts1_c: torch.Tensor,
                 scale0: torch.Tensor | float = 1.0, scale1: torch.Tensor | float = 1.0,

@@ -15,7 +15,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 
 from ..model.fine import window_softargmax
 
@@ -68,17 +67,8 @@ def stage2_expectation(sim_matrix_ff: torch.Tensor, m_ids: torch.Tensor, i_ids: 
     indices (di, dj) directly, i.e. without the +1 offset, and index -1 wraps to the last row/column:
     the inference quirk of spec §5.11 step 4, which the loss shares.
     """
-    d = torch.arange(-1, 2, device=sim_matrix_ff.device)
-    rows = (di[:, None, None] + d[None, :, None]).expand(-1, 3, 3)
-    cols = (dj[:, None, None] + d[None, None, :]).expand(-1, 3, 3)
-    rows = torch.where(rows < 0, rows + window + 2, rows)
-    cols = torch.where(cols < 0, cols + window + 2, cols)
-    grid = sim_matrix_ff.reshape(-1, window * window, window + 2, window + 2)
-    vals = grid[m_ids[:, None, None].expand(-1, 3, 3), i_ids[:, None, None].expand(-1, 3, 3), rows, cols]
-    heat = F.softmax(vals.reshape(-1, 9).float() / temperature, dim=-1).reshape(-1, 3, 3)
-    ex = (heat * d.float()[None, None, :]).sum((1, 2))
-    ey = (heat * d.float()[None, :, None]).sum((1, 2))
-    return torch.stack([ex, ey], dim=-1)
+    grid = sim_matrix_ff.reshape(-1, window * window, window + 2, window + 2)[m_ids, i_ids]
+    return window_softargmax(grid, di, dj, temperature)
 
 
 def local_loss(sim_matrix_ff: torch.Tensor, fspv: dict, cfg: LossConfig = LossConfig()) -> torch.Tensor:
