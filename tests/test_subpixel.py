@@ -118,6 +118,14 @@ def test_weights_carry_their_subpixel_mode(tmp_path) -> None:
     assert forced.net.config.fine.subpixel == "reference"
 
 
+def test_unknown_mode_in_weights_names_the_file(tmp_path) -> None:
+    from vmatcher_hloc.errors import CheckpointError
+
+    bad = save_state_dict(VMatcher(get_config("vmatcher-t")), tmp_path / "bad.pt", meta={"subpixel": "cubic"})
+    with pytest.raises(CheckpointError, match=r"bad\.pt.*cubic"):
+        load_model("vmatcher-t", weights=bad, device="cpu")
+
+
 def test_hloc_conf_selects_the_subpixel_mode(tmp_path) -> None:
     from vmatcher_hloc.matching.dense import VMatcherDense
 

@@ -124,7 +124,10 @@ def load_model(name: str = "vmatcher-t", weights: str | os.PathLike | None = Non
     if state is not None and name not in PRESETS:
         raise ValueError(f"unknown model {name!r}; choose one of {', '.join(PRESETS)}")
     if checkpoint is not None and "subpixel" not in overrides and checkpoint.meta.get("subpixel"):
-        overrides["subpixel"] = checkpoint.meta["subpixel"]  # the refinement these weights were trained for
+        mode = checkpoint.meta["subpixel"]  # the refinement these weights were trained for
+        if mode not in SUBPIXEL_MODES:
+            raise CheckpointError(f"{path}: meta['subpixel'] is {mode!r}, not one of {', '.join(SUBPIXEL_MODES)}")
+        overrides["subpixel"] = mode
     net = VMatcher(get_config(name, opt=opt, **overrides))
     if state is None:
         message = RANDOM_INIT_WARNING.format(name=name)

@@ -249,18 +249,15 @@ class FineMatching(nn.Module):
 
     def softargmax_offsets(self, win0: torch.Tensor, win1: torch.Tensor, idx_l: torch.Tensor,
                            idx_r: torch.Tensor) -> torch.Tensor:
-        """``subpixel="softargmax"``: (M, 2) offsets in [-1, 1] px of image 1's stage-1 pixel ``idx_r``, the
+        """``subpixel="softargmax"``: (M, 2) offsets in [-1, 1] px of image 1's stage-1 pixel ``idx_r``: the
         soft-argmax (temperature ``local_regress_temperature``) of the stage-1 logits of image 0's pixel
-        ``idx_l`` over the 3x3 centred on it (the padded
-        10x10 window gives every central pixel its neighbours)."""
+        ``idx_l`` over the 3x3 centred on it; the padded 10x10 window gives every central pixel its neighbours."""
         m, w = len(win0), self.cfg.fine_window_size
         if m == 0:
             return win0.new_zeros(0, 2, dtype=torch.float32)
-        c, d = win0.shape[-1], self.cfg.local_regress_slicedim
         with torch.autocast(win0.device.type, enabled=False):
-            rows = win0[torch.arange(m, device=win0.device), idx_l, :-d].float() / c ** 0.5
-            sim = torch.bmm(rows[:, None], (win1[..., :-d].float() / c ** 0.5).transpose(1, 2))
-        grid = sim.reshape(m, w + 2, w + 2)
+            rows = win0[torch.arange(m, device=win0.device), idx_l][:, None].float()
+            grid = self.pixel_similarity(rows, win1.float()).reshape(m, w + 2, w + 2)
         return window_softargmax(grid, torch.div(idx_r, w, rounding_mode="floor") + 1, idx_r % w + 1,
                                  self.cfg.local_regress_temperature)
 
