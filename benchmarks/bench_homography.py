@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from vmatcher_hloc.model.fine import SUBPIXEL_MODES
 from vmatcher_hloc.train.datasets import HomographyConfig, HomographyDataset
 from vmatcher_hloc.train.evaluation import corner_error, estimate_homography, pose_auc
 from vmatcher_hloc.train.trainer import load_config, split_sources
@@ -130,7 +131,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=777, help="differs from the training validation seed")
     parser.add_argument("--estimator", choices=["opencv", "poselib"], default="opencv")
     parser.add_argument("--precision", default="fp32")
-    parser.add_argument("--subpixel", choices=["reference", "softargmax"],
+    parser.add_argument("--subpixel", choices=SUBPIXEL_MODES,
                         help="sub-pixel refinement (default: the one the weights record, else reference)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--output")
@@ -138,8 +139,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     from vmatcher_hloc.api import load_model
 
-    extra = {"subpixel": args.subpixel} if args.subpixel else {}
-    matcher = load_model("vmatcher-t", weights=args.weights, device="cpu", precision=args.precision, **extra)
+    matcher = load_model("vmatcher-t", weights=args.weights, device="cpu", precision=args.precision,
+                         subpixel=args.subpixel)
     result = {"weights": args.weights, "precision": args.precision, "subpixel": matcher.net.config.fine.subpixel,
               "homography": [homography_benchmark(matcher, args.config, args.pairs, s, args.seed, args.estimator)
                              for s in args.size],

@@ -19,6 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from vmatcher_hloc import load_model  # noqa: E402
+from vmatcher_hloc.model.fine import SUBPIXEL_MODES  # noqa: E402
 from vmatcher_hloc.train.datasets import HomographyConfig, HomographyDataset  # noqa: E402
 from vmatcher_hloc.train.trainer import load_config, split_sources  # noqa: E402
 
@@ -32,7 +33,7 @@ def main() -> int:
     parser.add_argument("--pairs", type=int, default=30)
     parser.add_argument("--size", type=int, default=256)
     parser.add_argument("--seed", type=int, default=7)
-    parser.add_argument("--subpixel", choices=["reference", "softargmax"],
+    parser.add_argument("--subpixel", choices=SUBPIXEL_MODES,
                         help="the sub-pixel step to measure (default: the one the weights record)")
     args = parser.parse_args()
     cfg = load_config(ROOT / args.config)
@@ -40,8 +41,7 @@ def main() -> int:
     hcfg = HomographyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.data.homography.items()})
     hcfg.size = (args.size, args.size)
     dataset = HomographyDataset(held_out, hcfg, length=args.pairs, seed=args.seed)
-    matcher = load_model("vmatcher-t", weights=args.weights, precision="fp32",
-                         **({"subpixel": args.subpixel} if args.subpixel else {}))
+    matcher = load_model("vmatcher-t", weights=args.weights, precision="fp32", subpixel=args.subpixel)
     mode = matcher.net.config.fine.subpixel
     residual, offset = [], []
     for i in range(len(dataset)):

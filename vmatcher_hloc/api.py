@@ -114,7 +114,8 @@ def load_model(name: str = "vmatcher-t", weights: str | os.PathLike | None = Non
     warning when there are none), ``"official"`` -> the official checkpoint (cache, then download), or a
     checkpoint path (official Lightning format or a bare state_dict). ``opt`` selects Opt matching.
     ``overrides`` set config fields by name, e.g. ``thr=0.0, border_rm=0``. Weights written by this
-    project's trainer record their sub-pixel refinement (``subpixel``), which applies unless overridden.
+    project's trainer record their sub-pixel refinement (``subpixel``), which applies unless overridden
+    (``subpixel=None`` counts as not overridden).
     """
     dev = resolve_device(device)
     prec = resolve_precision(precision, dev)
@@ -123,6 +124,8 @@ def load_model(name: str = "vmatcher-t", weights: str | os.PathLike | None = Non
     state = checkpoint.state if checkpoint is not None else None
     if state is not None and name not in PRESETS:
         raise ValueError(f"unknown model {name!r}; choose one of {', '.join(PRESETS)}")
+    if overrides.get("subpixel", "") is None:  # None: not chosen by the caller
+        del overrides["subpixel"]
     if checkpoint is not None and "subpixel" not in overrides and checkpoint.meta.get("subpixel"):
         mode = checkpoint.meta["subpixel"]  # the refinement these weights were trained for
         if mode not in SUBPIXEL_MODES:
@@ -198,8 +201,8 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
 def model_from_args(args: argparse.Namespace) -> Matcher:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the logger already reports random weights
-        extra = {"subpixel": args.subpixel} if getattr(args, "subpixel", None) else {}
-        return load_model(args.model, args.weights, args.device, args.precision, args.opt, **extra)
+        return load_model(args.model, args.weights, args.device, args.precision, args.opt,
+                          subpixel=getattr(args, "subpixel", None))
 
 
 def _cmd_match_pair(args: argparse.Namespace) -> int:

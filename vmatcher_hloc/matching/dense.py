@@ -166,11 +166,9 @@ class VMatcherDense(torch.nn.Module):
             overrides["thr"] = float(self.conf["match_threshold"])
         if self.conf.get("border_rm") is not None:
             overrides["border_rm"] = int(self.conf["border_rm"])
-        if self.conf.get("subpixel") is not None:
-            overrides["subpixel"] = str(self.conf["subpixel"])
         self.matcher = load_model(name, weights, device=self.conf.get("device") or "auto",
                                   precision=self.conf.get("precision") or "fp32",
-                                  opt=bool(self.conf.get("opt")), **overrides)
+                                  opt=bool(self.conf.get("opt")), subpixel=self.conf.get("subpixel"), **overrides)
         self.net = self.matcher.net  # registered so that .to(device) / .eval() reach the network
 
     @staticmethod
