@@ -164,6 +164,28 @@ def test_trainer_with_the_softargmax_loss_logs_it_and_exports_the_mode(tmp_path)
     assert torch.load(out, weights_only=True)["meta"]["subpixel"] == "softargmax"
 
 
+def test_trainer_freeze_trains_only_the_unfrozen_modules(tmp_path):
+    from vmatcher_hloc.train.trainer import Trainer, TrainConfigError, load_config
+
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / f"im{k}.png"), _texture(seed=k))
+    frozen = ["backbone", "vim_layers", "norm_i", "norm_f"]
+    overrides = [f"run_dir={tmp_path / 'run'}", "model_overrides={num_layers: 2}", "max_steps=2",
+                 f"data.sources=[{tmp_path}]", "data.holdout=[im2]", "data.val_pairs=1",
+                 "data.homography={size: [48, 48]}", "optim.batch_size=1", "optim.accumulation=1",
+                 "val_every_steps=1", "log_every_steps=1", "precision=fp32", f"freeze=[{', '.join(frozen)}]"]
+    t = Trainer(load_config(None, overrides))
+    before = {k: v.clone() for k, v in t.net.state_dict().items()}
+    t.run()  # validation runs between the steps: the frozen modules must come back in eval mode
+    after = t.net.state_dict()
+    changed = {k.split(".")[0] for k in before if not torch.equal(before[k], after[k])}
+    assert changed == {"fine_preprocess"}  # weights and batch-norm statistics of the rest untouched
+    assert not any(m.training for name in frozen for m in getattr(t.net, name).modules())
+    assert t.net.fine_preprocess.training
+    with pytest.raises(TrainConfigError, match="backbon"):
+        Trainer(load_config(None, overrides[:-1] + ["freeze=[backbon]"]))
+
+
 def test_trainer_runs_on_megadepth_layout(tmp_path):
     from vmatcher_hloc.train.trainer import Trainer, load_config
 

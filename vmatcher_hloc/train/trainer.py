@@ -122,6 +122,9 @@ class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     loss: dict = field(default_factory=dict)  # LossConfig fields
+    # top-level modules kept fixed (no gradient, eval-mode batch norm), e.g. [backbone, vim_layers, norm_i, norm_f]
+    # to fine-tune only fine_preprocess; empty trains everything (reference)
+    freeze: list = field(default_factory=list)
     checkpoint_minutes: float = 10.0
     val_every_steps: int = 250
     val_every_minutes: float = 0.0  # also validate when this much time passed (0 = off)
@@ -227,7 +230,7 @@ def _to_device(batch: dict, device: str) -> dict:
 @torch.no_grad()
 def validate(net, dataset: HomographyDataset, cfg: TrainConfig, method: str = "poselib") -> dict[str, Any]:
     """Corner-error AUC@3/5/10 px of RANSAC homographies from the model's matches on fixed pairs."""
-    was_training = net.training
+    modes = {m: m.training for m in net.modules()}  # restored one by one: frozen modules stay in eval mode
     net.eval()
     errors, n_matches, t0 = [], [], time.time()
     for i in range(len(dataset)):
@@ -239,7 +242,8 @@ def validate(net, dataset: HomographyDataset, cfg: TrainConfig, method: str = "p
         H = estimate_homography(k0, k1, out["mconf"].float().cpu().numpy(), 3.0, 1024, method)
         errors.append(corner_error(H, s["H_0to1"].double().numpy(), tuple(im0.shape[-2:])))
         n_matches.append(len(k0))
-    net.train(was_training)
+    for m, training in modes.items():
+        m.train(training)
     auc = pose_auc(errors, (3, 5, 10))
     return {"auc@3": auc[0], "auc@5": auc[1], "auc@10": auc[2], "median_corner_error": float(np.median(errors)),
             "mean_matches": float(np.mean(n_matches)), "pairs": len(errors), "seconds": time.time() - t0}
@@ -265,6 +269,7 @@ class Trainer:
             self.net = self.net.to(memory_format=torch.channels_last)
         if cfg.convs_fp32 and cfg.precision == "bf16":
             convs_in_fp32(self.net)
+        self._freeze(cfg.freeze)
         o = cfg.optim
         self.opt = torch.optim.AdamW(self.net.parameters(), lr=o.lr, betas=o.betas, eps=o.eps,
                                      weight_decay=o.weight_decay)
@@ -287,6 +292,20 @@ class Trainer:
              "exclude_patterns": cfg.data.exclude}, indent=1))
         self.step, self.samples, self.wall, self.best = 0, 0, 0.0, -1.0
         self._stop = False
+
+    def _freeze(self, names: list) -> None:
+        """Keep the named top-level modules fixed: no gradients (AdamW then skips them) and eval mode, so
+        their batch norms use, and keep, the running statistics."""
+        children = dict(self.net.named_children())
+        unknown = [n for n in names if n not in children]
+        if unknown:
+            raise TrainConfigError(f"freeze: unknown module(s) {', '.join(map(str, unknown))}; "
+                                   f"choose from {', '.join(children)}")
+        for name in names:
+            children[name].eval().requires_grad_(False)
+        if names:
+            trainable = sum(p.numel() for p in self.net.parameters() if p.requires_grad)
+            logger.info("frozen: %s; %d trainable parameters", ", ".join(names), trainable)
 
     # -- checkpoints ---------------------------------------------------------------------------------
     def save(self, name: str = "last.ckpt", extra: dict | None = None) -> Path:
