@@ -1,0 +1,54 @@
+"""The shipped vmatcher-t weights match real photos: a held-out image under a known homography and the
+Middlebury motorcycle pair (both from scikit-image). Bounds sit well below the measured figures (README
+model card), so they catch a broken or wrongly loaded file, not a small change in accuracy."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import vmatcher_hloc
+from vmatcher_hloc.demo import disparity_errors
+from vmatcher_hloc.weights import shipped_weights
+
+pytestmark = pytest.mark.skipif(shipped_weights("vmatcher-t") is None, reason="no shipped vmatcher-t weights")
+
+
+@pytest.fixture(scope="module")
+def matcher():
+    return vmatcher_hloc.load_model("vmatcher-t", precision="fp32", device="cpu")
+
+
+def test_held_out_photo_under_a_known_homography(matcher) -> None:
+    from skimage.data import coffee  # held out from training (configs/train_homography_t.yaml)
+
+    gray = cv2.cvtColor(coffee(), cv2.COLOR_RGB2GRAY)
+    image0 = cv2.resize(gray, (320, 240), interpolation=cv2.INTER_AREA)
+    H = np.array([[0.95, 0.12, 10.0], [-0.08, 1.02, 6.0], [2e-5, 1e-4, 1.0]])  # ~7 degrees, mild perspective
+    image1 = cv2.warpPerspective(image0, H, (320, 240), flags=cv2.INTER_LINEAR)
+    out = matcher.match_tensors(*(torch.from_numpy(im).float()[None, None] / 255 for im in (image0, image1)))
+    k0, k1 = out["keypoints0"].numpy().astype(np.float64), out["keypoints1"].numpy().astype(np.float64)
+    projected = cv2.perspectiveTransform(k0[None], H)[0]
+    inside = (projected > 4).all(1) & (projected < [316, 236]).all(1)
+    errors = np.linalg.norm(k1 - projected, axis=1)[inside]
+    assert inside.sum() > 300
+    assert np.median(errors) < 1.0 and (errors < 3).mean() > 0.85
+    H_est, _ = cv2.findHomography(k0, k1, cv2.USAC_MAGSAC, 3.0)
+    corners = np.array([[0, 0], [319, 0], [319, 239], [0, 239]], np.float64)[None]
+    corner_error = np.linalg.norm(cv2.perspectiveTransform(corners, H_est) - cv2.perspectiveTransform(corners, H), axis=2)
+    assert corner_error.mean() < 2.0
+
+
+def test_middlebury_motorcycle_disparities(matcher) -> None:
+    from skimage.data import stereo_motorcycle
+
+    left, right, disparity = stereo_motorcycle()
+    h, w = left.shape[0] // 8 * 8, left.shape[1] // 8 * 8
+    grays = [cv2.cvtColor(im[:h, :w], cv2.COLOR_RGB2GRAY) for im in (left, right)]
+    out = matcher.match_tensors(*(torch.from_numpy(g).float()[None, None] / 255 for g in grays))
+    errors = disparity_errors(out["keypoints0"].numpy(), out["keypoints1"].numpy(), disparity[:h, :w])
+    errors = errors[np.isfinite(errors)]
+    assert len(errors) > 2000
+    assert (errors < 1).mean() > 0.8 and (errors < 1 / 3).mean() > 0.45
