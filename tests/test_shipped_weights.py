@@ -7,10 +7,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-import torch
 
 import vmatcher_hloc
-from vmatcher_hloc.demo import disparity_errors
+from vmatcher_hloc.demo import disparity_errors, stereo_pair
 from vmatcher_hloc.weights import shipped_weights
 
 pytestmark = pytest.mark.skipif(shipped_weights("vmatcher-t") is None, reason="no shipped vmatcher-t weights")
@@ -28,8 +27,8 @@ def test_held_out_photo_under_a_known_homography(matcher) -> None:
     image0 = cv2.resize(gray, (320, 240), interpolation=cv2.INTER_AREA)
     H = np.array([[0.95, 0.12, 10.0], [-0.08, 1.02, 6.0], [2e-5, 1e-4, 1.0]])  # ~7 degrees, mild perspective
     image1 = cv2.warpPerspective(image0, H, (320, 240), flags=cv2.INTER_LINEAR)
-    out = matcher.match_tensors(*(torch.from_numpy(im).float()[None, None] / 255 for im in (image0, image1)))
-    k0, k1 = out["keypoints0"].numpy().astype(np.float64), out["keypoints1"].numpy().astype(np.float64)
+    out = matcher.match(image0, image1)
+    k0, k1 = out["keypoints0"].astype(np.float64), out["keypoints1"].astype(np.float64)
     projected = cv2.perspectiveTransform(k0[None], H)[0]
     inside = (projected > 4).all(1) & (projected < [316, 236]).all(1)
     errors = np.linalg.norm(k1 - projected, axis=1)[inside]
@@ -42,13 +41,9 @@ def test_held_out_photo_under_a_known_homography(matcher) -> None:
 
 
 def test_middlebury_motorcycle_disparities(matcher) -> None:
-    from skimage.data import stereo_motorcycle
-
-    left, right, disparity = stereo_motorcycle()
-    h, w = left.shape[0] // 8 * 8, left.shape[1] // 8 * 8
-    grays = [cv2.cvtColor(im[:h, :w], cv2.COLOR_RGB2GRAY) for im in (left, right)]
-    out = matcher.match_tensors(*(torch.from_numpy(g).float()[None, None] / 255 for g in grays))
-    errors = disparity_errors(out["keypoints0"].numpy(), out["keypoints1"].numpy(), disparity[:h, :w])
+    left, right, disparity = stereo_pair()
+    out = matcher.match(left, right)  # the demo's path: keypoints in the original 741 x 500 pixels
+    errors = disparity_errors(out["keypoints0"], out["keypoints1"], disparity)
     errors = errors[np.isfinite(errors)]
     assert len(errors) > 2000
     assert (errors < 1).mean() > 0.8 and (errors < 1 / 3).mean() > 0.45
