@@ -5,7 +5,8 @@
    SIFT (ratio test 0.8), both with the same estimator (OpenCV RANSAC, 3 px).
 2. Middlebury motorcycle (scikit-image): fraction of VMatcher matches within 1/3 px (and 1 px) of the
    ground-truth disparity (x_right = x_left - d, y_right = y_left), SIFT for reference; also for VMatcher's
-   matches of highest confidence, as many as SIFT found (an equal-count comparison).
+   matches of highest confidence, as many as SIFT found (an equal-count comparison), and the 1/3 px gap to
+   SIFT with its 95 % binomial interval ("ahead" only when the whole interval is above zero).
 
     python benchmarks/bench_homography.py [--weights PATH] [--pairs 100] [--size 256] [--subpixel MODE]
         [--output out.json]
@@ -106,6 +107,16 @@ def _disparity_stats(k0: np.ndarray, k1: np.ndarray, disp: np.ndarray) -> dict:
             "median_error": float(np.median(err)) if len(err) else float("inf")}
 
 
+def proportion_gap(a: dict, b: dict, key: str = "within_1/3px") -> dict:
+    """a[key] - b[key] with the half-width of its 95 % interval (normal approximation of two independent
+    binomial proportions over the matches with ground truth). Matches of one pair are not independent
+    trials, so the interval is, if anything, too narrow: a gap inside it is a tie."""
+    pa, pb, na, nb = a[key], b[key], max(a["with_gt"], 1), max(b["with_gt"], 1)
+    half = 1.96 * float(np.sqrt(pa * (1 - pa) / na + pb * (1 - pb) / nb))
+    gap = pa - pb
+    return {"gap": gap, "ci95_half_width": half, "verdict": "ahead" if gap > half else "behind" if gap < -half else "tie"}
+
+
 def motorcycle_benchmark(matcher) -> dict:
     import skimage.data
 
@@ -118,15 +129,17 @@ def motorcycle_benchmark(matcher) -> dict:
     k0, k1, scores = vmatcher_matches(matcher, t0, t1)
     p0, p1 = sift_matches(g0, g1)
     top = np.argsort(-scores, kind="stable")[:len(p0)]  # as many matches as SIFT, by confidence
-    return {"size": [h, w], "vmatcher": _disparity_stats(k0, k1, disp), "sift": _disparity_stats(p0, p1, disp),
-            "vmatcher_top_sift_count": _disparity_stats(k0[top], k1[top], disp)}
+    res = {"size": [h, w], "vmatcher": _disparity_stats(k0, k1, disp), "sift": _disparity_stats(p0, p1, disp),
+           "vmatcher_top_sift_count": _disparity_stats(k0[top], k1[top], disp)}
+    res["gap_to_sift_1/3px"] = proportion_gap(res["vmatcher"], res["sift"])
+    return res
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", default=str(ROOT / "vmatcher_hloc/weights/vmatcher-t_homography.pt"))
     parser.add_argument("--config", default="configs/train_homography_t.yaml", help="for the held-out split")
-    parser.add_argument("--pairs", type=int, default=100)
+    parser.add_argument("--pairs", type=int, default=100, help="0: the motorcycle only")
     parser.add_argument("--size", type=int, nargs="+", default=[256])
     parser.add_argument("--seed", type=int, default=777, help="differs from the training validation seed")
     parser.add_argument("--estimator", choices=["opencv", "poselib"], default="opencv")
@@ -143,7 +156,7 @@ def main() -> None:
                          subpixel=args.subpixel)
     result = {"weights": args.weights, "precision": args.precision, "subpixel": matcher.net.config.fine.subpixel,
               "homography": [homography_benchmark(matcher, args.config, args.pairs, s, args.seed, args.estimator)
-                             for s in args.size],
+                             for s in args.size if args.pairs > 0],
               "motorcycle": motorcycle_benchmark(matcher)}
     print(f"vmatcher-t weights {args.weights}, {args.precision}, sub-pixel refinement: {result['subpixel']}")
     for r in result["homography"]:
@@ -158,6 +171,8 @@ def main() -> None:
         v = m[k]
         print(f"  {label:9s} {v['matches']} matches, within 1/3 px {v['within_1/3px']:.3f}, within 1 px "
               f"{v['within_1px']:.3f}, median error {v['median_error']:.2f} px")
+    g = m["gap_to_sift_1/3px"]
+    print(f"  within 1/3 px, vmatcher - sift: {g['gap']:+.3f} +- {g['ci95_half_width']:.3f} (95 %, binomial): {g['verdict']}")
     if args.output:
         Path(args.output).write_text(json.dumps(result, indent=1))
 
