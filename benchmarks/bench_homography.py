@@ -6,10 +6,11 @@
 2. Middlebury motorcycle (scikit-image): fraction of VMatcher matches within 1/3 px (and 1 px) of the
    ground-truth disparity (x_right = x_left - d, y_right = y_left), SIFT for reference; also for VMatcher's
    matches of highest confidence, as many as SIFT found (an equal-count comparison), and the 1/3 px gap to
-   SIFT with its 95 % binomial interval ("ahead" only when the whole interval is above zero).
+   SIFT with its 95 % binomial interval ("ahead" only when the whole interval is above zero). At the
+   original size and enlarged 2x (``--motorcycle-scales``): both methods always see the same images.
 
     python benchmarks/bench_homography.py [--weights PATH] [--pairs 100] [--size 256] [--subpixel MODE]
-        [--output out.json]
+        [--motorcycle-scales 1 2] [--output out.json]
 """
 
 from __future__ import annotations
@@ -55,7 +56,26 @@ def vmatcher_matches(matcher, im0: torch.Tensor, im1: torch.Tensor):
     return out["keypoints0"].cpu().numpy(), out["keypoints1"].cpu().numpy(), out["scores"].cpu().numpy()
 
 
-def homography_benchmark(matcher, config: str, pairs: int, size: int, seed: int, estimator: str) -> dict:
+def match_both(matcher, gray0: np.ndarray, gray1: np.ndarray, scale: float = 1.0) -> dict:
+    """VMatcher and SIFT on the same images: two float HxW arrays in [0, 1] (sides multiples of 8), enlarged by
+    ``scale`` with the package's preprocessing (``resize_force``, INTER_CUBIC) when it is not 1; SIFT gets the
+    8-bit version of exactly what VMatcher sees. Keypoints come back in the original pixels."""
+    from vmatcher_hloc.images import prepare, to_original
+
+    prepared = [prepare(g, resize_max=round(max(g.shape) * scale), resize_force=scale != 1.0) for g in (gray0, gray1)]
+    t = time.perf_counter()
+    k0, k1, scores = vmatcher_matches(matcher, prepared[0].tensor[0], prepared[1].tensor[0])
+    t_vm = time.perf_counter() - t
+    t = time.perf_counter()
+    p0, p1 = sift_matches(*(to_uint8(p.tensor) for p in prepared))
+    t_sift = time.perf_counter() - t
+    k0, k1, p0, p1 = (to_original(k, prepared[i % 2].scale).astype(np.float64) for i, k in enumerate((k0, k1, p0, p1)))
+    return {"vmatcher": (k0, k1, scores), "sift": (p0, p1), "seconds": {"vmatcher": t_vm, "sift": t_sift},
+            "matched_size": list(prepared[0].tensor.shape[-2:])}
+
+
+def homography_benchmark(matcher, config: str, pairs: int, size: int, seed: int, estimator: str,
+                         scale: float = 1.0) -> dict:
     cfg = load_config(ROOT / config)
     _, val = split_sources(cfg.data, ROOT)
     hcfg = HomographyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.data.homography.items()})
@@ -67,17 +87,15 @@ def homography_benchmark(matcher, config: str, pairs: int, size: int, seed: int,
     for i in range(len(ds)):
         s = ds[i]
         H_gt = s["H_0to1"].double().numpy()
-        t = time.perf_counter()
-        k0, k1, sc = vmatcher_matches(matcher, s["image0"], s["image1"])
-        times["vmatcher"] += time.perf_counter() - t
+        both = match_both(matcher, s["image0"][0].numpy(), s["image1"][0].numpy(), scale)
+        k0, k1, sc = both["vmatcher"]
+        p0, p1 = both["sift"]
         errs["vmatcher"].append(corner_error(estimate_homography(k0, k1, sc, 3.0, 1024, estimator), H_gt, (size, size)))
-        nm["vmatcher"].append(len(k0))
-        t = time.perf_counter()
-        p0, p1 = sift_matches(to_uint8(s["image0"]), to_uint8(s["image1"]))
-        times["sift"] += time.perf_counter() - t
         errs["sift"].append(corner_error(estimate_homography(p0, p1, None, 3.0, 10**9, estimator), H_gt, (size, size)))
-        nm["sift"].append(len(p0))
-    res = {"pairs": len(ds), "size": size, "seed": seed, "estimator": estimator, "images": sorted(val)}
+        for k, (a, *_) in (("vmatcher", both["vmatcher"]), ("sift", both["sift"])):
+            nm[k].append(len(a))
+            times[k] += both["seconds"][k]
+    res = {"pairs": len(ds), "size": size, "scale": scale, "seed": seed, "estimator": estimator, "images": sorted(val)}
     for k in errs:
         auc = pose_auc(errs[k], (3, 5, 10))
         res[k] = {"auc@3": auc[0], "auc@5": auc[1], "auc@10": auc[2],
@@ -117,21 +135,23 @@ def proportion_gap(a: dict, b: dict, key: str = "within_1/3px") -> dict:
     return {"gap": gap, "ci95_half_width": half, "verdict": "ahead" if gap > half else "behind" if gap < -half else "tie"}
 
 
-def motorcycle_benchmark(matcher) -> dict:
+def motorcycle_benchmark(matcher, scale: float = 1.0) -> dict:
+    """The pair cropped to multiples of 8 and matched by both methods at ``scale`` (``match_both``), scored in
+    the original pixels, where the ground truth lives."""
     import skimage.data
 
     left, right, disp = skimage.data.stereo_motorcycle()
     h, w = left.shape[0] // 8 * 8, left.shape[1] // 8 * 8  # crop (no resize: the GT stays valid)
-    g0 = cv2.cvtColor(left[:h, :w], cv2.COLOR_RGB2GRAY)
-    g1 = cv2.cvtColor(right[:h, :w], cv2.COLOR_RGB2GRAY)
+    grays = [cv2.cvtColor(im[:h, :w], cv2.COLOR_RGB2GRAY).astype(np.float32) / 255 for im in (left, right)]
     disp = disp[:h, :w].astype(np.float64)
-    t0, t1 = (torch.from_numpy(g).float()[None] / 255 for g in (g0, g1))
-    k0, k1, scores = vmatcher_matches(matcher, t0, t1)
-    p0, p1 = sift_matches(g0, g1)
+    both = match_both(matcher, *grays, scale)
+    (k0, k1, scores), (p0, p1) = both["vmatcher"], both["sift"]
     top = np.argsort(-scores, kind="stable")[:len(p0)]  # as many matches as SIFT, by confidence
-    res = {"size": [h, w], "vmatcher": _disparity_stats(k0, k1, disp), "sift": _disparity_stats(p0, p1, disp),
+    res = {"scale": scale, "size": [h, w], "matched_size": both["matched_size"],
+           "vmatcher": _disparity_stats(k0, k1, disp), "sift": _disparity_stats(p0, p1, disp),
            "vmatcher_top_sift_count": _disparity_stats(k0[top], k1[top], disp)}
     res["gap_to_sift_1/3px"] = proportion_gap(res["vmatcher"], res["sift"])
+    res["gap_to_sift_1/3px_equal_count"] = proportion_gap(res["vmatcher_top_sift_count"], res["sift"])
     return res
 
 
@@ -146,6 +166,10 @@ def main() -> None:
     parser.add_argument("--precision", default="fp32")
     parser.add_argument("--subpixel", choices=SUBPIXEL_MODES,
                         help="sub-pixel refinement (default: the one the weights record, else reference)")
+    parser.add_argument("--homography-scale", type=float, default=1.0,
+                        help="enlarge the homography pairs by this factor before matching (both methods)")
+    parser.add_argument("--motorcycle-scales", type=float, nargs="+", default=[1.0, 2.0],
+                        help="enlarge the stereo pair by these factors before matching (both methods)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--output")
     args = parser.parse_args()
@@ -155,24 +179,30 @@ def main() -> None:
     matcher = load_model("vmatcher-t", weights=args.weights, device="cpu", precision=args.precision,
                          subpixel=args.subpixel)
     result = {"weights": args.weights, "precision": args.precision, "subpixel": matcher.net.config.fine.subpixel,
-              "homography": [homography_benchmark(matcher, args.config, args.pairs, s, args.seed, args.estimator)
+              "homography": [homography_benchmark(matcher, args.config, args.pairs, s, args.seed, args.estimator,
+                                                   args.homography_scale)
                              for s in args.size if args.pairs > 0],
-              "motorcycle": motorcycle_benchmark(matcher)}
+              "motorcycle": [motorcycle_benchmark(matcher, f) for f in args.motorcycle_scales]}
     print(f"vmatcher-t weights {args.weights}, {args.precision}, sub-pixel refinement: {result['subpixel']}")
     for r in result["homography"]:
-        print(f"held-out homographies, {r['pairs']} pairs at {r['size']}px ({r['estimator']} RANSAC 3 px):")
+        print(f"held-out homographies, {r['pairs']} pairs at {r['size']}px, matched at x{r['scale']:g} "
+              f"({r['estimator']} RANSAC 3 px):")
         for k in ("vmatcher", "sift"):
             v = r[k]
             print(f"  {k:9s} AUC@3/5/10 {v['auc@3']:.3f} / {v['auc@5']:.3f} / {v['auc@10']:.3f}  median err "
                   f"{v['median_corner_error']:.2f} px  matches {v['mean_matches']:.0f}  {v['seconds_per_pair']:.2f} s/pair")
-    m = result["motorcycle"]
-    print(f"Middlebury motorcycle {m['size'][1]}x{m['size'][0]}:")
-    for k, label in (("vmatcher", "vmatcher"), ("vmatcher_top_sift_count", "vmatcher, top by score"), ("sift", "sift")):
-        v = m[k]
-        print(f"  {label:9s} {v['matches']} matches, within 1/3 px {v['within_1/3px']:.3f}, within 1 px "
-              f"{v['within_1px']:.3f}, median error {v['median_error']:.2f} px")
-    g = m["gap_to_sift_1/3px"]
-    print(f"  within 1/3 px, vmatcher - sift: {g['gap']:+.3f} +- {g['ci95_half_width']:.3f} (95 %, binomial): {g['verdict']}")
+    for m in result["motorcycle"]:
+        print(f"Middlebury motorcycle {m['size'][1]}x{m['size'][0]}, matched at "
+              f"{m['matched_size'][1]}x{m['matched_size'][0]} (x{m['scale']:g}), both methods:")
+        for k, label in (("vmatcher", "vmatcher"), ("vmatcher_top_sift_count", "vmatcher, top by score"),
+                         ("sift", "sift")):
+            v = m[k]
+            print(f"  {label:9s} {v['matches']} matches, within 1/3 px {v['within_1/3px']:.3f}, within 1 px "
+                  f"{v['within_1px']:.3f}, median error {v['median_error']:.2f} px")
+        for key, label in (("gap_to_sift_1/3px", "all matches"), ("gap_to_sift_1/3px_equal_count", "top by score")):
+            g = m[key]
+            print(f"  within 1/3 px, vmatcher ({label}) - sift: {g['gap']:+.3f} +- {g['ci95_half_width']:.3f} "
+                  f"(95 %, binomial): {g['verdict']}")
     if args.output:
         Path(args.output).write_text(json.dumps(result, indent=1))
 

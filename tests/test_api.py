@@ -84,6 +84,36 @@ def test_resize_max_and_multiple_of_8() -> None:
     np.testing.assert_allclose(to_original(np.array([[319.5, 215.5]]), prep.scale), [[740.5, 499.5]], atol=1e-4)
 
 
+def test_resize_force_enlarges_and_maps_back() -> None:
+    """hloc's resize_force: the long side becomes resize_max even when that enlarges; a feature of the
+    enlarged image maps back onto the same feature of the original (centre-origin convention)."""
+    image = np.zeros((100, 150), np.float32)
+    image[40:60, 70:90] = 1.0  # a bright square, centre (79.5, 49.5)
+    assert prepare(image, resize_max=300).tensor.shape[-2:] == (96, 144)  # no enlarging without force
+    prep = prepare(image, resize_max=300, resize_force=True)
+    assert prep.tensor.shape[-2:] == (200, 296)
+    big = prep.tensor[0, 0].numpy()
+    assert big.min() >= 0.0 and big.max() <= 1.0  # cubic overshoot clipped
+    ys, xs = np.mgrid[:200, :296]
+    centroid = [(xs * big).sum() / big.sum(), (ys * big).sum() / big.sum()]
+    np.testing.assert_allclose(to_original(np.array([centroid]), prep.scale)[0], [79.5, 49.5], atol=0.02)
+    with pytest.raises(ImageError, match="resize_force needs resize_max"):
+        prepare(image, resize_force=True, name="a.png")
+
+
+def test_match_reports_processed_sizes(matcher, monkeypatch) -> None:
+    seen = []
+
+    def fake(t0, t1):
+        seen.append(tuple(t0.shape[-2:]))
+        return {"keypoints0": torch.zeros(0, 2), "keypoints1": torch.zeros(0, 2), "scores": torch.zeros(0)}
+
+    monkeypatch.setattr(matcher, "match_tensors", fake)
+    out = matcher.match(np.zeros((70, 100), np.uint8), np.zeros((70, 100), np.uint8), 200, resize_force=True)
+    assert seen == [(136, 200)] and out["processed_sizes"] == [(200, 136), (200, 136)]
+    assert out["sizes"] == [(100, 70), (100, 70)]
+
+
 def test_bad_images(tmp_path, matcher) -> None:
     with pytest.raises(ImageError, match="not found: .*missing.png"):
         matcher.match(tmp_path / "missing.png", tmp_path / "missing.png")

@@ -47,3 +47,20 @@ def test_middlebury_motorcycle_disparities(matcher) -> None:
     errors = errors[np.isfinite(errors)]
     assert len(errors) > 2000
     assert (errors < 1).mean() > 0.8 and (errors < 1 / 3).mean() > 0.45
+
+
+def test_enlarged_input_is_more_precise_in_original_pixels(matcher) -> None:
+    """resize_force 2x on a crop of the motorcycle pair: the fine stage is precise to a fraction of the pixels
+    it sees, so errors in original pixels shrink (README, input scale). Measured (session 11): 0.494 within
+    1/3 px at the original size, 0.629 enlarged."""
+    left, right, disparity = stereo_pair()
+    crop = (slice(120, 376), slice(200, 584))  # 256 x 384, on the motorcycle
+    pair = [np.ascontiguousarray(im[crop]) for im in (left, right)]
+    fractions = []
+    for kwargs in ({}, {"resize_max": 768, "resize_force": True}):
+        out = matcher.match(*pair, **kwargs)
+        errors = disparity_errors(out["keypoints0"], out["keypoints1"], disparity[crop])
+        errors = errors[np.isfinite(errors)]
+        assert len(errors) > 500
+        fractions.append((errors < 1 / 3).mean())
+    assert fractions[1] > fractions[0] + 0.08 and fractions[1] > 0.58, fractions

@@ -77,20 +77,26 @@ class Matcher:
         return {"keypoints0": out["mkpts0_f"].float(), "keypoints1": out["mkpts1_f"].float(),
                 "scores": out["mconf"].float()}
 
-    def match(self, image0: ImageLike, image1: ImageLike, resize_max: int | None = None) -> dict[str, Any]:
+    def match(self, image0: ImageLike, image1: ImageLike, resize_max: int | None = None,
+              resize_force: bool = False) -> dict[str, Any]:
         """Match two images (paths or arrays: gray/RGB, uint8 or float in [0, 1], any size).
 
+        ``resize_max``: long side at most this; with ``resize_force`` exactly this, enlarging too (hloc's
+        names). Enlarging 2x costs ~4x the time and halves the error in original pixels (README, model card).
+
         Returns numpy ``keypoints0``, ``keypoints1`` (N, 2; x, y in original pixels), ``scores`` (N,)
-        (probabilities, or logits in Opt mode) and ``time`` (seconds of the network forward).
+        (probabilities, or logits in Opt mode), ``time`` (seconds of the network forward), ``sizes`` and
+        ``processed_sizes`` ((w, h) of the originals and of what the network saw).
         """
-        prepared = [prepare(load_grayscale(img, name), resize_max, name=name)
+        prepared = [prepare(load_grayscale(img, name), resize_max, name=name, resize_force=resize_force)
                     for img, name in ((image0, _describe(image0, "image0")), (image1, _describe(image1, "image1")))]
         start = time.perf_counter()
         pred = self.match_tensors(prepared[0].tensor, prepared[1].tensor)
         elapsed = time.perf_counter() - start
         kpts = [to_original(pred[f"keypoints{i}"].cpu().numpy(), prepared[i].scale) for i in (0, 1)]
         return {"keypoints0": kpts[0], "keypoints1": kpts[1], "scores": pred["scores"].cpu().numpy(),
-                "time": elapsed, "sizes": [p.original_size for p in prepared]}
+                "time": elapsed, "sizes": [p.original_size for p in prepared],
+                "processed_sizes": [tuple(p.tensor.shape[:1:-1]) for p in prepared]}
 
     def __repr__(self) -> str:
         return (f"Matcher({self.name}, weights={self.weights}, device={self.device}, precision={self.precision}, "
@@ -198,6 +204,12 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto")
 
 
+def add_resize_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--resize-max", type=int, default=None, help="resize so the long side is at most this")
+    parser.add_argument("--resize-force", action="store_true",
+                        help="resize the long side to exactly --resize-max, enlarging too (more precise, slower)")
+
+
 def model_from_args(args: argparse.Namespace) -> Matcher:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the logger already reports random weights
@@ -210,8 +222,8 @@ def _cmd_match_pair(args: argparse.Namespace) -> int:
 
     matcher = model_from_args(args)
     images = [load_grayscale(p, str(p)) for p in (args.image0, args.image1)]
-    matcher.match(images[0], images[1], args.resize_max)  # warm-up (JIT kernels, allocator)
-    result = matcher.match(images[0], images[1], args.resize_max)
+    matcher.match(images[0], images[1], args.resize_max, args.resize_force)  # warm-up (JIT kernels, allocator)
+    result = matcher.match(images[0], images[1], args.resize_max, args.resize_force)
     print(f"{len(result['scores'])} matches in {result['time'] * 1000:.0f} ms "
           f"({matcher.name}, {matcher.precision}, {matcher.device}, weights: {matcher.weights})")
     if args.out:
@@ -235,7 +247,7 @@ def add_subcommands(subparsers: Any) -> None:
     p.add_argument("image0", type=Path)
     p.add_argument("image1", type=Path)
     add_model_arguments(p)
-    p.add_argument("--resize-max", type=int, default=None, help="resize so the long side is at most this")
+    add_resize_arguments(p)
     p.add_argument("--out", type=Path, default=None, help="match picture (PNG/JPG)")
     p.add_argument("--json", type=Path, default=None, help="write keypoints and scores as JSON")
     p.set_defaults(func=_cmd_match_pair)

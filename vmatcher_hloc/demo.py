@@ -56,13 +56,18 @@ def run_demo(args: argparse.Namespace) -> int:
 
     left, right, disparity = stereo_pair()
     matcher = model_from_args(args)
-    matcher.match(left, right, args.resize_max)  # warm-up: JIT kernels, allocator
-    result = matcher.match(left, right, args.resize_max)
+    matcher.match(left, right, args.resize_max, args.resize_force)  # warm-up: JIT kernels, allocator
+    result = matcher.match(left, right, args.resize_max, args.resize_force)
     stats = evaluate(result, disparity)
     errors = stats.pop("errors")
     print(f"Middlebury motorcycle (scikit-image), {left.shape[1]}x{left.shape[0]} px, model {matcher.name}, "
           f"weights: {matcher.weights}, precision {matcher.precision} on {matcher.device}, "
           f"sub-pixel refinement: {matcher.net.config.fine.subpixel}")
+    if result["processed_sizes"][0] != result["sizes"][0]:
+        w, h = result["processed_sizes"][0]
+        how = (f"--resize-max {args.resize_max}{' --resize-force' if args.resize_force else ''}"
+               if args.resize_max else "sides floored to multiples of 8")
+        print(f"  matched at {w}x{h} px ({how}); keypoints mapped back to the original")
     print(f"  matches: {stats['matches']}  (with valid GT disparity: {stats['with_gt']})")
     print(f"  time: {result['time'] * 1000:.0f} ms per pair (network forward, after one warm-up run)")
     print(f"  within 1/3 px of GT: {stats['within_1/3px']:.1%}   within 1 px: {stats['within_1px']:.1%}   "
@@ -82,10 +87,10 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def add_subcommands(subparsers: Any) -> None:
-    from .api import add_model_arguments
+    from .api import add_model_arguments, add_resize_arguments
 
     p = subparsers.add_parser("demo", help="match the Middlebury stereo pair and score it against GT")
     add_model_arguments(p)
-    p.add_argument("--resize-max", type=int, default=None)
+    add_resize_arguments(p)
     p.add_argument("--out", default="demo_matches.png", help="match picture to write")
     p.set_defaults(func=run_demo)

@@ -79,22 +79,29 @@ class Prepared:
     original_size: tuple[int, int]  # (w, h)
 
 
-def prepare(image: np.ndarray, resize_max: int | None = None, dfactor: int = 8, name: str = "image") -> Prepared:
-    """Resize (long side to ``resize_max`` if larger) and fit both sides to multiples of ``dfactor``.
+def prepare(image: np.ndarray, resize_max: int | None = None, dfactor: int = 8, name: str = "image",
+            resize_force: bool = False) -> Prepared:
+    """Resize (long side to ``resize_max`` if larger, or always with ``resize_force``, as hloc's feature
+    extraction) and fit both sides to multiples of ``dfactor``.
 
-    One OpenCV resize to the final size: INTER_AREA when shrinking, INTER_LINEAR otherwise.
+    One OpenCV resize to the final size: INTER_AREA when shrinking, INTER_CUBIC (clipped to [0, 1]) when
+    enlarging. Enlarging trades time for precision: the fine stage is precise to a fraction of *its* pixel.
     """
     h, w = image.shape
     if min(h, w) < MIN_SIDE:
         raise ImageError(f"{name} is {h}x{w} px: VMatcher needs at least {MIN_SIDE} px per side")
-    s = resize_max / max(h, w) if resize_max and max(h, w) > resize_max else 1.0
+    if resize_force and not resize_max:
+        raise ImageError(f"{name}: resize_force needs resize_max (the long side to resize to)")
+    s = resize_max / max(h, w) if resize_max and (resize_force or max(h, w) > resize_max) else 1.0
     new_w, new_h = (int(round(w * s)) // dfactor) * dfactor, (int(round(h * s)) // dfactor) * dfactor
     if min(new_w, new_h) < MIN_SIDE:
         raise ImageError(f"{name} would be {new_h}x{new_w} px after resizing to {resize_max}: "
                          f"VMatcher needs at least {MIN_SIDE} px per side")
     if (new_w, new_h) != (w, h):
-        interp = cv2.INTER_AREA if new_w * new_h < w * h else cv2.INTER_LINEAR
-        image = cv2.resize(image, (new_w, new_h), interpolation=interp)
+        if new_w * new_h < w * h:
+            image = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_AREA)
+        else:
+            image = np.clip(cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_CUBIC), 0.0, 1.0)
     tensor = torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32))[None, None]
     return Prepared(tensor, np.array([w / new_w, h / new_h], dtype=np.float64), (w, h))
 
