@@ -112,6 +112,8 @@ def test_match_reports_processed_sizes(matcher, monkeypatch) -> None:
     out = matcher.match(np.zeros((70, 100), np.uint8), np.zeros((70, 100), np.uint8), 200, resize_force=True)
     assert seen == [(136, 200)] and out["processed_sizes"] == [(200, 136), (200, 136)]
     assert out["sizes"] == [(100, 70), (100, 70)]
+    with pytest.raises(ValueError, match="needs resize_max"):
+        matcher.match(np.zeros((70, 100), np.uint8), np.zeros((70, 100), np.uint8), resize_force=True)
 
 
 def test_bad_images(tmp_path, matcher) -> None:

@@ -88,6 +88,8 @@ class Matcher:
         (probabilities, or logits in Opt mode), ``time`` (seconds of the network forward), ``sizes`` and
         ``processed_sizes`` ((w, h) of the originals and of what the network saw).
         """
+        if resize_force and not resize_max:
+            raise ValueError("resize_force (--resize-force) needs resize_max (--resize-max), the long side to resize to")
         prepared = [prepare(load_grayscale(img, name), resize_max, name=name, resize_force=resize_force)
                     for img, name in ((image0, _describe(image0, "image0")), (image1, _describe(image1, "image1")))]
         start = time.perf_counter()
