@@ -7,10 +7,11 @@
    ground-truth disparity (x_right = x_left - d, y_right = y_left), SIFT for reference; also for VMatcher's
    matches of highest confidence, as many as SIFT found (an equal-count comparison), and the 1/3 px gap to
    SIFT with its 95 % binomial interval ("ahead" only when the whole interval is above zero). At the
-   original size and enlarged 2x (``--motorcycle-scales``): both methods always see the same images.
+   original size and enlarged 2x (``--motorcycle-scales``; ``--homography-scale`` for part 1): both methods
+   always see the same images.
 
     python benchmarks/bench_homography.py [--weights PATH] [--pairs 100] [--size 256] [--subpixel MODE]
-        [--motorcycle-scales 1 2] [--output out.json]
+        [--homography-scale 1] [--motorcycle-scales 1 2] [--output out.json]
 """
 
 from __future__ import annotations

@@ -82,7 +82,7 @@ class Matcher:
         """Match two images (paths or arrays: gray/RGB, uint8 or float in [0, 1], any size).
 
         ``resize_max``: long side at most this; with ``resize_force`` exactly this, enlarging too (hloc's
-        names). Enlarging 2x costs ~4x the time and halves the error in original pixels (README, model card).
+        names). Enlarging 2x costs ~4-6x the time and halves the error in original pixels (README, model card).
 
         Returns numpy ``keypoints0``, ``keypoints1`` (N, 2; x, y in original pixels), ``scores`` (N,)
         (probabilities, or logits in Opt mode), ``time`` (seconds of the network forward), ``sizes`` and
