@@ -33,19 +33,28 @@ from vmatcher_hloc.train.evaluation import corner_error, estimate_homography, po
 from vmatcher_hloc.train.trainer import load_config, split_sources
 
 ROOT = Path(__file__).resolve().parents[1]
+SIFT_RATIOS = (0.5, 0.6, 0.7, 0.8)  # the motorcycle's operating points; 0.8 (Lowe's) is the main SIFT row
 
 
-def sift_matches(im0: np.ndarray, im1: np.ndarray, ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
+def sift_matches_by_ratio(im0: np.ndarray, im1: np.ndarray, ratios: tuple[float, ...]) -> dict:
+    """OpenCV SIFT + brute-force 2-NN, filtered by Lowe's ratio test at each of ``ratios``:
+    {ratio: (p0 (N, 2), p1 (N, 2))}. Detection and matching run once for all ratios."""
     sift = cv2.SIFT_create()
     k0, d0 = sift.detectAndCompute(im0, None)
     k1, d1 = sift.detectAndCompute(im1, None)
     if d0 is None or d1 is None or len(k0) < 2 or len(k1) < 2:
-        return np.zeros((0, 2)), np.zeros((0, 2))
-    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
-    good = [m for m, n in (p for p in pairs if len(p) == 2) if m.distance < ratio * n.distance]
-    p0 = np.array([k0[m.queryIdx].pt for m in good]).reshape(-1, 2)
-    p1 = np.array([k1[m.trainIdx].pt for m in good]).reshape(-1, 2)
-    return p0, p1
+        return {r: (np.zeros((0, 2)), np.zeros((0, 2))) for r in ratios}
+    pairs = [p for p in cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2) if len(p) == 2]
+    out = {}
+    for ratio in ratios:
+        good = [m for m, n in pairs if m.distance < ratio * n.distance]
+        out[ratio] = (np.array([k0[m.queryIdx].pt for m in good]).reshape(-1, 2),
+                      np.array([k1[m.trainIdx].pt for m in good]).reshape(-1, 2))
+    return out
+
+
+def sift_matches(im0: np.ndarray, im1: np.ndarray, ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
+    return sift_matches_by_ratio(im0, im1, (ratio,))[ratio]
 
 
 def to_uint8(x: torch.Tensor) -> np.ndarray:
@@ -57,10 +66,12 @@ def vmatcher_matches(matcher, im0: torch.Tensor, im1: torch.Tensor):
     return out["keypoints0"].cpu().numpy(), out["keypoints1"].cpu().numpy(), out["scores"].cpu().numpy()
 
 
-def match_both(matcher, gray0: np.ndarray, gray1: np.ndarray, scale: float = 1.0) -> dict:
+def match_both(matcher, gray0: np.ndarray, gray1: np.ndarray, scale: float = 1.0,
+               sift_ratios: tuple[float, ...] = (0.8,)) -> dict:
     """VMatcher and SIFT on the same images: two float HxW arrays in [0, 1] (sides multiples of 8), enlarged by
     ``scale`` with the package's preprocessing (``resize_force``, INTER_CUBIC) when it is not 1; SIFT gets the
-    8-bit version of exactly what VMatcher sees. Keypoints come back in the original pixels."""
+    8-bit version of exactly what VMatcher sees. Keypoints come back in the original pixels. ``sift`` holds
+    the matches at the first ratio, ``sift_by_ratio`` those at each."""
     from vmatcher_hloc.images import prepare, to_original
 
     prepared = [prepare(g, resize_max=round(max(g.shape) * scale), resize_force=scale != 1.0) for g in (gray0, gray1)]
@@ -68,10 +79,12 @@ def match_both(matcher, gray0: np.ndarray, gray1: np.ndarray, scale: float = 1.0
     k0, k1, scores = vmatcher_matches(matcher, prepared[0].tensor[0], prepared[1].tensor[0])
     t_vm = time.perf_counter() - t
     t = time.perf_counter()
-    p0, p1 = sift_matches(*(to_uint8(p.tensor) for p in prepared))
+    by_ratio = sift_matches_by_ratio(*(to_uint8(p.tensor) for p in prepared), sift_ratios)
     t_sift = time.perf_counter() - t
-    k0, k1, p0, p1 = (to_original(k, prepared[i % 2].scale).astype(np.float64) for i, k in enumerate((k0, k1, p0, p1)))
-    return {"vmatcher": (k0, k1, scores), "sift": (p0, p1), "seconds": {"vmatcher": t_vm, "sift": t_sift},
+    back = [lambda k, i=i: to_original(k, prepared[i].scale).astype(np.float64) for i in (0, 1)]
+    by_ratio = {r: (back[0](p0), back[1](p1)) for r, (p0, p1) in by_ratio.items()}
+    return {"vmatcher": (back[0](k0), back[1](k1), scores), "sift": by_ratio[sift_ratios[0]],
+            "sift_by_ratio": by_ratio, "seconds": {"vmatcher": t_vm, "sift": t_sift},
             "matched_size": list(prepared[0].tensor.shape[-2:])}
 
 
@@ -136,23 +149,30 @@ def proportion_gap(a: dict, b: dict, key: str = "within_1/3px") -> dict:
     return {"gap": gap, "ci95_half_width": half, "verdict": "ahead" if gap > half else "behind" if gap < -half else "tie"}
 
 
-def motorcycle_benchmark(matcher, scale: float = 1.0) -> dict:
+def motorcycle_benchmark(matcher, scale: float = 1.0, sift_ratios: tuple[float, ...] = SIFT_RATIOS) -> dict:
     """The pair cropped to multiples of 8 and matched by both methods at ``scale`` (``match_both``), scored in
-    the original pixels, where the ground truth lives."""
+    the original pixels, where the ground truth lives. ``operating_points``: SIFT at each ratio against
+    VMatcher's matches of highest score, as many as SIFT keeps (a stricter ratio makes SIFT more precise)."""
     import skimage.data
 
     left, right, disp = skimage.data.stereo_motorcycle()
     h, w = left.shape[0] // 8 * 8, left.shape[1] // 8 * 8  # crop (no resize: the GT stays valid)
     grays = [cv2.cvtColor(im[:h, :w], cv2.COLOR_RGB2GRAY).astype(np.float32) / 255 for im in (left, right)]
     disp = disp[:h, :w].astype(np.float64)
-    both = match_both(matcher, *grays, scale)
+    both = match_both(matcher, *grays, scale, (0.8, *sorted(set(sift_ratios) - {0.8})))
     (k0, k1, scores), (p0, p1) = both["vmatcher"], both["sift"]
-    top = np.argsort(-scores, kind="stable")[:len(p0)]  # as many matches as SIFT, by confidence
+    order = np.argsort(-scores, kind="stable")
+    top = order[:len(p0)]  # as many matches as SIFT, by confidence
     res = {"scale": scale, "size": [h, w], "matched_size": both["matched_size"],
            "vmatcher": _disparity_stats(k0, k1, disp), "sift": _disparity_stats(p0, p1, disp),
            "vmatcher_top_sift_count": _disparity_stats(k0[top], k1[top], disp)}
     res["gap_to_sift_1/3px"] = proportion_gap(res["vmatcher"], res["sift"])
     res["gap_to_sift_1/3px_equal_count"] = proportion_gap(res["vmatcher_top_sift_count"], res["sift"])
+    res["operating_points"] = []
+    for ratio, (q0, q1) in sorted(both["sift_by_ratio"].items()):
+        sift, vm = _disparity_stats(q0, q1, disp), _disparity_stats(k0[order[:len(q0)]], k1[order[:len(q0)]], disp)
+        res["operating_points"].append({"sift_ratio": ratio, "sift": sift, "vmatcher_top": vm,
+                                        "gap_1/3px": proportion_gap(vm, sift)})
     return res
 
 
@@ -204,6 +224,12 @@ def main() -> None:
             g = m[key]
             print(f"  within 1/3 px, vmatcher ({label}) - sift: {g['gap']:+.3f} +- {g['ci95_half_width']:.3f} "
                   f"(95 %, binomial): {g['verdict']}")
+        print("  operating points (SIFT ratio: SIFT vs VMatcher's top matches by score, as many; within 1/3 px):")
+        for op in m["operating_points"]:
+            g = op["gap_1/3px"]
+            print(f"    ratio {op['sift_ratio']:.1f}: {op['sift']['matches']} matches, sift {op['sift']['within_1/3px']:.3f}"
+                  f", vmatcher {op['vmatcher_top']['within_1/3px']:.3f}: {g['gap']:+.3f} +- {g['ci95_half_width']:.3f} "
+                  f"{g['verdict']}")
     if args.output:
         Path(args.output).write_text(json.dumps(result, indent=1))
 
