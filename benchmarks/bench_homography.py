@@ -33,7 +33,8 @@ from vmatcher_hloc.train.evaluation import corner_error, estimate_homography, po
 from vmatcher_hloc.train.trainer import load_config, split_sources
 
 ROOT = Path(__file__).resolve().parents[1]
-SIFT_RATIOS = (0.5, 0.6, 0.7, 0.8)  # the motorcycle's operating points; 0.8 (Lowe's) is the main SIFT row
+LOWE_RATIO = 0.8  # SIFT's ratio test for the main rows
+SIFT_RATIOS = (0.5, 0.6, 0.7, 0.8)  # the motorcycle's operating points
 
 
 def sift_matches_by_ratio(im0: np.ndarray, im1: np.ndarray, ratios: tuple[float, ...]) -> dict:
@@ -53,10 +54,6 @@ def sift_matches_by_ratio(im0: np.ndarray, im1: np.ndarray, ratios: tuple[float,
     return out
 
 
-def sift_matches(im0: np.ndarray, im1: np.ndarray, ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
-    return sift_matches_by_ratio(im0, im1, (ratio,))[ratio]
-
-
 def to_uint8(x: torch.Tensor) -> np.ndarray:
     return (x.squeeze().numpy() * 255).round().clip(0, 255).astype(np.uint8)
 
@@ -67,7 +64,7 @@ def vmatcher_matches(matcher, im0: torch.Tensor, im1: torch.Tensor):
 
 
 def match_both(matcher, gray0: np.ndarray, gray1: np.ndarray, scale: float = 1.0,
-               sift_ratios: tuple[float, ...] = (0.8,)) -> dict:
+               sift_ratios: tuple[float, ...] = (LOWE_RATIO,)) -> dict:
     """VMatcher and SIFT on the same images: two float HxW arrays in [0, 1] (sides multiples of 8), enlarged by
     ``scale`` with the package's preprocessing (``resize_force``, INTER_CUBIC) when it is not 1; SIFT gets the
     8-bit version of exactly what VMatcher sees. Keypoints come back in the original pixels. ``sift`` holds
@@ -159,7 +156,7 @@ def motorcycle_benchmark(matcher, scale: float = 1.0, sift_ratios: tuple[float, 
     h, w = left.shape[0] // 8 * 8, left.shape[1] // 8 * 8  # crop (no resize: the GT stays valid)
     grays = [cv2.cvtColor(im[:h, :w], cv2.COLOR_RGB2GRAY).astype(np.float32) / 255 for im in (left, right)]
     disp = disp[:h, :w].astype(np.float64)
-    both = match_both(matcher, *grays, scale, (0.8, *sorted(set(sift_ratios) - {0.8})))
+    both = match_both(matcher, *grays, scale, (LOWE_RATIO, *sorted(set(sift_ratios) - {LOWE_RATIO})))
     (k0, k1, scores), (p0, p1) = both["vmatcher"], both["sift"]
     order = np.argsort(-scores, kind="stable")
     top = order[:len(p0)]  # as many matches as SIFT, by confidence
