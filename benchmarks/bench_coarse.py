@@ -17,7 +17,9 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported (see README, Performance)
+# torch's and numba's OpenMP threads must not spin-wait (idle workers starve the kernels that run next); this
+# has to be chosen before torch is imported
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
@@ -42,7 +44,7 @@ def main() -> int:
         base = torch.randn(1, length, 256, generator=g)
         f0, f1 = ((base + 0.5 * torch.randn(1, length, 256, generator=g)) * args.scale for _ in range(2))
         for mode, opt in (("full", False), ("opt", True)):
-            matching = CoarseMatching(get_config("vmatcher-t", opt=opt).coarse)
+            matching = CoarseMatching(get_config("T", opt=opt).coarse)
 
             def products() -> None:
                 a, b = matching._operand(f0), matching._operand(f1)

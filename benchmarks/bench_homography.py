@@ -1,6 +1,7 @@
-"""Acceptance figures for the shipped (trained-here) VMatcher-T weights.
+"""Acceptance figures for the shipped (homography-trained) VMatcher-T weights.
 
-1. Held-out real photos (scenes never used in training, see ``data.holdout`` in the training config) under
+1. Held-out real photos (scenes never used in training, see ``data.holdout`` in the training config; the
+   photos are the config's ``data.sources``, with ``--data DIR`` in place of its folders) under
    random homographies: corner-error AUC@3/5/10 px of RANSAC homographies from VMatcher matches vs OpenCV
    SIFT (ratio test 0.8), both with the same estimator (OpenCV RANSAC, 3 px).
 2. Middlebury motorcycle (scikit-image): fraction of VMatcher matches within 1/3 px (and 1 px) of the
@@ -10,8 +11,11 @@
    original size and enlarged 2x (``--motorcycle-scales``; ``--homography-scale`` for part 1): both methods
    always see the same images.
 
-    python benchmarks/bench_homography.py [--weights PATH] [--pairs 100] [--size 256] [--subpixel MODE]
-        [--homography-scale 1] [--motorcycle-scales 1 2] [--output out.json]
+    python benchmarks/bench_homography.py [--data DIR] [--variant T] [--weights shipped|random|official|PATH]
+        [--pairs 100] [--size 256] [--subpixel MODE] [--homography-scale 1] [--motorcycle-scales 1 2]
+        [--output out.json]
+
+``--pairs 0`` runs the motorcycle only and needs no photo folder.
 """
 
 from __future__ import annotations
@@ -27,10 +31,12 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_matchers import WEIGHTS_HELP, load_vmatcher  # noqa: E402
 from vmatcher_hloc.model.fine import SUBPIXEL_MODES
 from vmatcher_hloc.train.datasets import HomographyConfig, HomographyDataset
 from vmatcher_hloc.train.evaluation import corner_error, estimate_homography, pose_auc
-from vmatcher_hloc.train.trainer import load_config, split_sources
+from vmatcher_hloc.train.trainer import load_config, split_sources, use_photo_folders
 
 ROOT = Path(__file__).resolve().parents[1]
 LOWE_RATIO = 0.8  # SIFT's ratio test for the main rows
@@ -59,21 +65,25 @@ def to_uint8(x: torch.Tensor) -> np.ndarray:
 
 
 def vmatcher_matches(matcher, im0: torch.Tensor, im1: torch.Tensor):
+    """(1, H, W) tensors -> keypoints and the values that rank the matches: the probabilities, or in Opt mode
+    the raw logits (Opt's ``scores``, sigmoid(logit - thr), saturate and would tie the top-ranked matches)."""
     out = matcher.match_tensors(im0[None], im1[None])
-    return out["keypoints0"].cpu().numpy(), out["keypoints1"].cpu().numpy(), out["scores"].cpu().numpy()
+    rank = out.get("logits", out["scores"])
+    return out["keypoints0"].cpu().numpy(), out["keypoints1"].cpu().numpy(), rank.cpu().numpy()
 
 
 def match_both(matcher, gray0: np.ndarray, gray1: np.ndarray, scale: float = 1.0,
                sift_ratios: tuple[float, ...] = (LOWE_RATIO,)) -> dict:
     """VMatcher and SIFT on the same images: two float HxW arrays in [0, 1] (sides multiples of 8), enlarged by
-    ``scale`` with the package's preprocessing (``resize_force``, INTER_CUBIC) when it is not 1; SIFT gets the
-    8-bit version of exactly what VMatcher sees. Keypoints come back in the original pixels. ``sift`` holds
-    the matches at the first ratio, ``sift_by_ratio`` those at each."""
-    from vmatcher_hloc.images import prepare, to_original
+    ``scale`` with the package's preprocessing (``load_and_preprocess`` with ``resize_force``: INTER_CUBIC) when
+    it is not 1; SIFT gets the 8-bit version of exactly what VMatcher sees. Keypoints come back in the original
+    pixels. ``sift`` holds the matches at the first ratio, ``sift_by_ratio`` those at each."""
+    from vmatcher_hloc.images import load_and_preprocess, to_original
 
-    prepared = [prepare(g, resize_max=round(max(g.shape) * scale), resize_force=scale != 1.0) for g in (gray0, gray1)]
+    prepared = [load_and_preprocess(g, resize_max=round(max(g.shape) * scale), resize_force=scale != 1.0,
+                                    name=f"image{i}") for i, g in enumerate((gray0, gray1))]
     t = time.perf_counter()
-    k0, k1, scores = vmatcher_matches(matcher, prepared[0].tensor[0], prepared[1].tensor[0])
+    k0, k1, scores = vmatcher_matches(matcher, prepared[0].tensor, prepared[1].tensor)
     t_vm = time.perf_counter() - t
     t = time.perf_counter()
     by_ratio = sift_matches_by_ratio(*(to_uint8(p.tensor) for p in prepared), sift_ratios)
@@ -86,8 +96,14 @@ def match_both(matcher, gray0: np.ndarray, gray1: np.ndarray, scale: float = 1.0
 
 
 def homography_benchmark(matcher, config: str, pairs: int, size: int, seed: int, estimator: str,
-                         scale: float = 1.0) -> dict:
+                         scale: float = 1.0, data: list[Path] | None = None) -> dict:
     cfg = load_config(ROOT / config)
+    if data:
+        use_photo_folders(cfg.data, data)
+    missing = [s for s in cfg.data.sources if not str(s).startswith("skimage:") and not (ROOT / s).exists()]
+    if missing:
+        raise SystemExit(f"photo folder(s) {', '.join(map(str, missing))} not found: pass --data DIR "
+                         "(or --pairs 0 for the motorcycle only)")
     _, val = split_sources(cfg.data, ROOT)
     hcfg = HomographyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.data.homography.items()})
     hcfg.size = (size, size)
@@ -175,8 +191,11 @@ def motorcycle_benchmark(matcher, scale: float = 1.0, sift_ratios: tuple[float, 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--weights", default=str(ROOT / "vmatcher_hloc/weights/vmatcher-t_homography.pt"))
+    parser.add_argument("--variant", default="T", help="T, B, T-Bi or B-Bi (or vmatcher-t, ...); default T")
+    parser.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     parser.add_argument("--config", default="configs/train_homography_t.yaml", help="for the held-out split")
+    parser.add_argument("--data", type=Path, nargs="+", default=None,
+                        help="photo folder(s) in place of the config's (default: data/ in the repository root)")
     parser.add_argument("--pairs", type=int, default=100, help="0: the motorcycle only")
     parser.add_argument("--size", type=int, nargs="+", default=[256])
     parser.add_argument("--seed", type=int, default=777, help="differs from the training validation seed")
@@ -192,16 +211,16 @@ def main() -> None:
     parser.add_argument("--output")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    from vmatcher_hloc.api import load_model
-
-    matcher = load_model("vmatcher-t", weights=args.weights, device="cpu", precision=args.precision,
-                         subpixel=args.subpixel)
-    result = {"weights": args.weights, "precision": args.precision, "subpixel": matcher.net.config.fine.subpixel,
+    matcher = load_vmatcher(args.variant, args.weights, device="cpu", precision=args.precision,
+                            subpixel=args.subpixel)
+    result = {"variant": matcher.variant, "weights": matcher.weights, "precision": args.precision,
+              "subpixel": matcher.net.config.fine.subpixel,
               "homography": [homography_benchmark(matcher, args.config, args.pairs, s, args.seed, args.estimator,
-                                                   args.homography_scale)
+                                                   args.homography_scale, args.data)
                              for s in args.size if args.pairs > 0],
               "motorcycle": [motorcycle_benchmark(matcher, f) for f in args.motorcycle_scales]}
-    print(f"vmatcher-t weights {args.weights}, {args.precision}, sub-pixel refinement: {result['subpixel']}")
+    print(f"VMatcher-{matcher.variant} weights {matcher.weights}, {args.precision}, sub-pixel refinement: "
+          f"{result['subpixel']}")
     for r in result["homography"]:
         print(f"held-out homographies, {r['pairs']} pairs at {r['size']}px, matched at x{r['scale']:g} "
               f"({r['estimator']} RANSAC 3 px):")

@@ -5,17 +5,23 @@ Every configuration runs in its own worker process (so that its peak RSS is its 
 load. Per configuration: ``--warmup`` untimed runs, then ``--runs`` timed runs (median and min reported),
 the number of matches and the worker's peak RSS (``ru_maxrss``: imports + model + the largest forward).
 
-All models get the same grayscale pair (640x480 TUM frames from ../shared, or scikit-image photos).
-LoFTR and ELoFTR have RANDOM weights (no peer weights can be downloaded here); VMatcher uses ``--weights``,
-else the weights shipped with the package (VMatcher-T), else seeded random weights (VMatcher-B). Random
-weights do not change the work of the networks, but they do change the number of matches, so every
+All models get the same grayscale pair: two TUM frames (``DIR/freiburg``) at 640x480, two Sceaux castle photos
+(``DIR/sceaux_castle``) at larger sizes, from the photo folder ``--data DIR`` (default: data/ in the repository
+root), or scikit-image photos when those are absent.
+LoFTR and ELoFTR have RANDOM weights (no peer weights can be downloaded here); VMatcher uses ``--weights``
+(``shipped``, ``random``, ``official`` or a checkpoint path), by default the weights shipped with the package
+for VMatcher-T and seeded random weights for the variants that ship none (VMatcher-B). Random weights do not change the work of the networks, but they do change the number of matches, so every
 randomly initialised matcher's coarse threshold is lowered to keep every mutual nearest neighbour (the
-most fine-stage work). Example (the README table):
+most fine-stage work). The commands of docs/BENCHMARKS.md:
 
     MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=17179869184 \\
         python benchmarks/bench_matchers.py --size 640x480 --runs 5
     python benchmarks/bench_matchers.py --size 1184x888 --runs 3 --configs vmatcher-t-opt-bf16 vmatcher-b-opt-bf16
     python benchmarks/bench_matchers.py --fidelity --weights vmatcher_hloc/weights/vmatcher-t_homography.pt
+
+Before/after timings of two checkouts in one run: ``PYTHONPATH=<checkout>`` times the package found there
+(its path is printed); the VMatcher workers speak both the current API (``load_model(variant, weights)``) and
+the older one (``load_model(name, weights=None)``, None meaning shipped, else random), see ``load_vmatcher``.
 
 On a GPU (fp16 autocast; mamba_ssm's kernels when installed), 640x480 and 1184 px:
 
@@ -26,6 +32,8 @@ On a GPU (fp16 autocast; mamba_ssm's kernels when installed), 640x480 and 1184 p
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import inspect
 import multiprocessing as mp
 import os
 import platform
@@ -38,32 +46,34 @@ import warnings
 from pathlib import Path
 
 # Two OpenMP runtimes share this process (torch's and the one numba's scan kernel uses); with their default
-# spin-waiting, idle workers of one starve the other on a small or shared CPU (measured here: 2-4x slower
-# forwards). Passive waiting must be chosen before torch is imported.
+# spin-waiting, idle workers of one starve the other on a small CPU. Passive waiting must be chosen before torch
+# is imported.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("VMATCHER_SHARED", ROOT.parent / "shared"))
-PAIRS = {  # (folder, two files) per aspect ratio; the first that exists is used
-    "freiburg": ("data/freiburg", ("1341847980.722988.png", "1341847983.738736.png")),
-    "sceaux": ("data/sceaux_castle", ("100_7100.jpg", "100_7101.jpg")),
+DATA = ROOT / "data"  # default photo folder (--data)
+PAIRS = {  # (folder inside the photo folder, two files) per aspect ratio
+    "freiburg": ("freiburg", ("1341847980.722988.png", "1341847983.738736.png")),
+    "sceaux": ("sceaux_castle", ("100_7100.jpg", "100_7101.jpg")),
 }
 VMATCHER = [f"vmatcher-{m}-{mode}-{p}" for m in ("t", "b") for mode in ("full", "opt") for p in ("fp32", "bf16")]
 PEERS = ["loftr-fp32", "loftr-bf16", "eloftr-fp32", "eloftr-bf16"]
-# --device cuda (the prepared GPU run of issue 5): fp16 autocast, T/B x full/Opt against ELoFTR
+# --device cuda: fp16 autocast, T/B x full/Opt against ELoFTR
 GPU_CONFIGS = ([f"vmatcher-{m}-{mode}-fp16" for m in ("t", "b") for mode in ("full", "opt")]
                + ["vmatcher-t-opt-fp32", "eloftr-fp32", "eloftr-fp16", "loftr-fp16"])
 DTYPES = {"fp32": None, "bf16": "bfloat16", "fp16": "float16"}
 
 
-def load_pair(width: int, height: int, pair: str) -> tuple[np.ndarray, np.ndarray]:
-    """Two real grayscale frames resized to width x height, float32 in [0, 1]."""
+def load_pair(width: int, height: int, pair: str,
+              data: str | os.PathLike = DATA) -> tuple[np.ndarray, np.ndarray, str]:
+    """Two real grayscale frames (``PAIRS[pair]`` inside the photo folder ``data``, else a scikit-image photo and
+    a shifted crop) resized to width x height, float32 in [0, 1], and a description of the source."""
     import cv2
 
     folder, names = PAIRS[pair]
-    paths = [SHARED / folder / n for n in names]
+    paths = [Path(data) / folder / n for n in names]
     if all(p.exists() for p in paths):
         images = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in paths]
         source = f"{folder}/{names[0]}, {names[1]}"
@@ -79,6 +89,75 @@ def load_pair(width: int, height: int, pair: str) -> tuple[np.ndarray, np.ndarra
     return out[0], out[1], source
 
 
+WEIGHTS_HELP = ("VMatcher weights: shipped (the file inside the package), random, official (download) or a "
+                "checkpoint path (default: shipped for VMatcher-T, random for the variants without a shipped "
+                "file, e.g. B)")
+
+
+def vmatcher_api() -> str:
+    """Which ``vmatcher_hloc`` is imported: "new" (``load_model(variant, weights="official"|"shipped"|"random"|
+    path)``) or "old" (``load_model(name, weights=None)``, None meaning the shipped file, else random)."""
+    from vmatcher_hloc import load_model
+
+    return "new" if next(iter(inspect.signature(load_model).parameters)) == "variant" else "old"
+
+
+def variant_name(variant: str) -> str:
+    """"T", "t" or "vmatcher-t" -> "T" (the registry's spelling under the new API)."""
+    if vmatcher_api() == "new":
+        from vmatcher_hloc.registry import get_model
+
+        return get_model(variant).variant
+    key = str(variant).strip().lower()
+    return (key[len("vmatcher-"):] if key.startswith("vmatcher-") else key).upper().replace("BI", "Bi")
+
+
+def weights_choice(variant: str, weights: str | os.PathLike | None) -> str | os.PathLike:
+    """``weights``, or when None the default: "shipped" where the variant has a shipped file, else "random"."""
+    if weights is not None:
+        return weights
+    if vmatcher_api() == "new":
+        from vmatcher_hloc.registry import get_model
+
+        return "shipped" if get_model(variant).shipped is not None else "random"
+    from vmatcher_hloc.weights import shipped_weights
+
+    return "shipped" if shipped_weights(f"vmatcher-{variant_name(variant).lower()}") is not None else "random"
+
+
+def load_vmatcher(variant: str, weights: str | os.PathLike | None = None, **kwargs):
+    """``load_model`` of whichever API is imported (:func:`vmatcher_api`) with the weights of
+    :func:`weights_choice`; ``kwargs`` (device, precision, opt, overrides) pass through."""
+    from vmatcher_hloc import load_model
+
+    variant, weights = variant_name(variant), weights_choice(variant, weights)
+    if vmatcher_api() == "new":
+        return load_model(variant, weights=weights, **kwargs)
+    name = f"vmatcher-{variant.lower()}"
+    if str(weights).lower() == "random":  # the old API's random init is weights=None where nothing is shipped
+        from vmatcher_hloc.weights import shipped_weights
+
+        if shipped_weights(name) is not None:
+            raise ValueError(f"the old API (this vmatcher_hloc) cannot load random weights for {name}: it ships "
+                             "weights")
+        weights = None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # its random-weights warning
+        return load_model(name, weights=weights, **kwargs)
+
+
+def matcher_label(matcher) -> str:
+    """VMatcher-<variant> with its weights (the old API's Matcher has ``name`` where the new one has ``variant``)."""
+    variant = getattr(matcher, "variant", None) or variant_name(matcher.name)
+    return f"VMatcher-{variant}, weights={matcher.weights}"
+
+
+def package_label() -> str:
+    import vmatcher_hloc
+
+    return f"vmatcher_hloc from {Path(vmatcher_hloc.__file__).parent} ({vmatcher_api()} API)"
+
+
 def build(config: str, weights: str | None, device: str = "cpu"):
     """-> (callable(image0, image1) -> number of matches, description); inputs live on ``device``."""
     import torch
@@ -87,23 +166,17 @@ def build(config: str, weights: str | None, device: str = "cpu"):
     family, *rest = config.split("-")
     precision = rest[-1]
     if family == "vmatcher":
-        from vmatcher_hloc import load_model
-        from vmatcher_hloc.weights import resolve_weights
-
         size, mode = rest[0], rest[1]
         opt = mode == "opt"
-        name = f"vmatcher-{size}"
-        trained = resolve_weights(name, weights) is not None  # given, or shipped with the package
+        trained = str(weights_choice(size, weights)).lower() != "random"  # shipped, official or a path
         thr = None if trained else (-1e4 if opt else 0.0)  # random weights: every mutual NN
         overrides = {} if thr is None else {"thr": thr}
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            matcher = load_model(name, weights=weights, device=device, precision=precision, opt=opt, **overrides)
+        matcher = load_vmatcher(size, weights, device=device, precision=precision, opt=opt, **overrides)
 
         def run(a, b):
             return len(matcher.match_tensors(a, b)["scores"])
 
-        return run, f"weights={matcher.weights}, thr={'default' if thr is None else thr}"
+        return run, f"{matcher_label(matcher)}, thr={'default' if thr is None else thr}"
 
     dtype = getattr(torch, DTYPES[precision]) if DTYPES[precision] else None
     autocast = torch.autocast(device, dtype=dtype or torch.float32, enabled=dtype is not None)
@@ -180,22 +253,20 @@ def fidelity(weights: str | None, image0, image1, source: str, threads: int) -> 
     """Share of the fp32 matches that bf16 reproduces within 1 px (both ends), same weights and pair."""
     import torch
 
-    from vmatcher_hloc import load_model
-
     torch.set_num_threads(threads)
     a, b = (torch.from_numpy(x)[None, None] for x in (image0, image1))
-    print(f"# VMatcher-T, weights {weights or 'random'}, {source} at {tuple(a.shape[-2:])} (H, W)")
-    print("| mode | fp32 matches | bf16 matches | fp32 matches reproduced within 1 px |")
-    print("|---|---|---|---|")
+    label = None
     for name, opt, overrides in (("full", False, {}), ("Opt", True, {}),
                                  ("Opt, similarity in fp32 (fp16matmul=False)", True, {"fp16matmul": False})):
         out = {}
         for precision in ("fp32", "bf16"):
             torch.manual_seed(0)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                matcher = load_model("vmatcher-t", weights=weights, device="cpu", precision=precision, opt=opt,
-                                     **overrides)
+            matcher = load_vmatcher("T", weights, device="cpu", precision=precision, opt=opt, **overrides)
+            if label is None:
+                label = matcher_label(matcher)
+                print(f"# {label}, {source} at {tuple(a.shape[-2:])} (H, W); {package_label()}")
+                print("| mode | fp32 matches | bf16 matches | fp32 matches reproduced within 1 px |")
+                print("|---|---|---|---|")
             out[precision] = matcher.match_tensors(a, b)
         k0, k1 = out["fp32"]["keypoints0"], out["fp32"]["keypoints1"]
         b0, b1 = out["bf16"]["keypoints0"], out["bf16"]["keypoints1"]
@@ -222,7 +293,7 @@ def machine(device: str = "cpu") -> str:
     native = "native bf16" if cpu_has_fast_bf16() else "no native bf16: the bf16 rows are emulated by oneDNN"
     gpu = f"GPU {torch.cuda.get_device_name(device)}, CUDA {torch.version.cuda}, " if device.startswith("cuda") else ""
     return (f"{gpu}{model}, {os.cpu_count()} cores, {amx}, {native}, torch {torch.__version__}, "
-            f"load average before the run {os.getloadavg()[0]:.2f}")
+            f"load average before the run {os.getloadavg()[0]:.2f}; {package_label()}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -233,12 +304,15 @@ def main(argv: list[str] | None = None) -> int:
                              "(the default there)")
     parser.add_argument("--device", default="cpu", help="cpu, or cuda (times after torch.cuda.synchronize(); "
                         "memory is the peak of allocated GPU memory)")
-    parser.add_argument("--weights", default=None, help="VMatcher checkpoint (default: random weights)")
+    parser.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--data", type=Path, default=DATA,
+                        help="photo folder with freiburg/ and sceaux_castle/ (default: data/ in the repository root)")
     parser.add_argument("--fidelity", action="store_true",
-                        help="instead of timing: how many fp32 matches of VMatcher-T bf16 reproduces (--weights)")
+                        help="instead of timing: how many fp32 matches of VMatcher-T bf16 reproduces (--weights; "
+                             "default shipped)")
     args = parser.parse_args(argv)
     if args.device.startswith("cuda"):
         import torch
@@ -249,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
         args.configs = GPU_CONFIGS if args.device.startswith("cuda") else VMATCHER + PEERS
     width, height = map(int, args.size.split("x"))
     pair = "freiburg" if width <= 640 else "sceaux"  # the TUM frames are 640x480: no upsampling
-    image0, image1, source = load_pair(width, height, pair)
+    image0, image1, source = load_pair(width, height, pair, args.data)
     if args.fidelity:
         return fidelity(args.weights, image0, image1, source, args.threads)
     ctx = mp.get_context("spawn")
@@ -316,5 +390,6 @@ def print_table(configs, times, matches, rss, base_rss, desc, memory: str = "pea
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(ROOT))
+    if importlib.util.find_spec("vmatcher_hloc") is None:  # not installed: this checkout's (PYTHONPATH wins)
+        sys.path.insert(0, str(ROOT))
     raise SystemExit(main())

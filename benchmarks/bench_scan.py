@@ -5,8 +5,8 @@
 (from the repository root with the package installed, or with PYTHONPATH=.)
 
 Prints median / min ms over ``--repeats`` runs (after one warm-up, which includes numba's JIT or cache load)
-and the max error relative to the sequential reference, for mild decays (A = -(1..16), the dt-bias init of
-spec §5.4, applied twice as the model does) and large decays (A x100, large deltas), then forward+backward of
+and the max error relative to the sequential reference, for mild decays (A = -(1..16), the reference's
+dt_proj bias initialisation, the bias applied twice as the model does) and large decays (A x100, large deltas), then forward+backward of
 the chunked path at a training size. Wall times are noisy when other processes share the CPU; with
 ``--threads 1`` the process CPU time is a contention-free estimate.
 """

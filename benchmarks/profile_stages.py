@@ -5,9 +5,13 @@ backbone, each layer type of the stack (mamba_v, mamba_v_s, mlp, self, cross), t
 the Mamba layers), coarse matching, fine preprocess and fine matching; "other" is the rest of the forward
 (token reshapes, norms, NaN checks). Times are CPU wall time per forward (ms), mean over ``--runs``.
 
-    python benchmarks/profile_stages.py --model vmatcher-t --precision bf16 --sizes 320x240 640x480 1184x888
+    python benchmarks/profile_stages.py --variant T --precision bf16 --sizes 320x240 640x480 1184x888
 
-Weights: ``--weights``, else the ones shipped with the package (VMatcher-T), else random. The coarse
+Images: the first two TUM frames of ``DIR/freiburg`` in the photo folder ``--data DIR`` (default: data/ in the
+repository root), else a scikit-image photo and a shifted crop, resized to each size.
+
+Weights: ``--weights`` (shipped, random, official or a path); by default the ones shipped with the package
+for VMatcher-T, random for the variants that ship none (VMatcher-B). The coarse
 threshold defaults to "all mutual nearest neighbours" (a realistic number of matches even with random
 weights, and the most fine-stage work); ``--thr`` sets it.
 """
@@ -19,12 +23,11 @@ import inspect
 import os
 import sys
 import time
-import warnings
 from pathlib import Path
 
 # Two OpenMP runtimes share this process (torch's and the one numba's scan kernel uses); with their default
-# spin-waiting, idle workers of one starve the other on a small or shared CPU (measured here: 2-4x slower
-# forwards). Passive waiting must be chosen before torch is imported.
+# spin-waiting, idle workers of one starve the other on a small CPU. Passive waiting must be chosen before torch
+# is imported.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np
@@ -32,22 +35,22 @@ import torch
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from vmatcher_hloc import load_model  # noqa: E402
+from bench_matchers import WEIGHTS_HELP, load_vmatcher  # noqa: E402
 from vmatcher_hloc.model import mamba  # noqa: E402
 from vmatcher_hloc.model.blocks import Block  # noqa: E402
 
 STAGES = ("backbone", "mamba_v", "mamba_v_s", "selective_scan", "mlp", "self", "cross", "coarse_matching",
           "fine_preprocess", "fine_matching")
-SHARED = Path(os.environ.get("VMATCHER_SHARED", Path(__file__).resolve().parents[2] / "shared"))
-FREIBURG = SHARED / "data" / "freiburg"
+DATA = Path(__file__).resolve().parents[1] / "data"  # default photo folder (--data)
 
 
-def load_pair(width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Two consecutive real frames (../shared freiburg, else scikit-image photos) resized to width x height."""
+def load_pair(width: int, height: int, data: str | os.PathLike = DATA) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two consecutive real frames (``data/freiburg``, else scikit-image photos) resized to width x height."""
     import cv2
 
-    frames = sorted(FREIBURG.glob("*.png"))
+    frames = sorted((Path(data) / "freiburg").glob("*.png"))
     if len(frames) >= 2:
         images = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in frames[:2]]
     else:
@@ -124,29 +127,29 @@ def profile_forward(matcher, image0: torch.Tensor, image1: torch.Tensor, runs: i
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--model", default="vmatcher-t")
-    parser.add_argument("--weights", default=None)
+    parser.add_argument("--variant", default="T", help="T, B, T-Bi or B-Bi (or vmatcher-t, ...); default T")
+    parser.add_argument("--weights", default=None, help=WEIGHTS_HELP)
     parser.add_argument("--opt", action="store_true")
     parser.add_argument("--precision", default="bf16", choices=("fp32", "bf16"))
     parser.add_argument("--sizes", nargs="+", default=["320x240", "640x480", "1184x888"])
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--thr", type=float, default=None, help="coarse threshold (default: all mutual NNs)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--data", type=Path, default=DATA,
+                        help="photo folder with freiburg/ (default: data/ in the repository root)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     thr = args.thr if args.thr is not None else (-1e4 if args.opt else 0.0)
     torch.manual_seed(0)  # the same random weights in every run
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        matcher = load_model(args.model, weights=args.weights, device="cpu", precision=args.precision,
-                             opt=args.opt, thr=thr)
+    matcher = load_vmatcher(args.variant, args.weights, device="cpu", precision=args.precision, opt=args.opt,
+                            thr=thr)
     rows = []
     for size in args.sizes:
         width, height = map(int, size.split("x"))
-        rows.append((size, profile_forward(matcher, *load_pair(width, height), runs=args.runs)))
+        rows.append((size, profile_forward(matcher, *load_pair(width, height, args.data), runs=args.runs)))
     columns = list(STAGES) + ["other", "total"]
     mode = "Opt" if args.opt else "full"
-    print(f"{args.model} {mode} {args.precision}, {torch.get_num_threads()} threads, ms per pair "
+    print(f"VMatcher-{matcher.variant} {mode} {args.precision}, {torch.get_num_threads()} threads, ms per pair "
           f"(selective_scan is part of mamba_v/mamba_v_s; weights: {matcher.weights}; thr {thr}; "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}; load average {os.getloadavg()[0]:.1f})")
     print("| size | matches | " + " | ".join(columns) + " |")

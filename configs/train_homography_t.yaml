@@ -1,18 +1,19 @@
-# VMatcher-T from scratch on random homographies of real photos (CPU, bf16 autocast).
-# Paths are relative to the repository root. Run:
-#   vmatcher-hloc train --config configs/train_homography_t.yaml
-# Resume (weights, optimizer state, sample counter):
-#   vmatcher-hloc train --config configs/train_homography_t.yaml --resume /work/runs/train_t/last.ckpt
+# VMatcher-T from scratch on random homographies of real photos (CPU, bf16 autocast where it is native).
+# Relative paths are resolved against the repository root (the parent of this folder). Run:
+#   vmatcher-hloc train --config configs/train_homography_t.yaml --data PHOTOS
+# PHOTOS is the photo folder (default: data/ in the repository root; docs/MODEL_CARD.md lists what the
+# shipped weights were trained on). Resume (weights, optimizer state, sample counter):
+#   vmatcher-hloc train --config configs/train_homography_t.yaml --data PHOTOS --resume runs/train_t/last.ckpt
 model: vmatcher-t
-run_dir: /work/runs/train_t
+run_dir: runs/train_t  # --run-dir DIR overrides
 seed: 66
 threads: 2
-precision: auto      # bf16 on a CPU with AVX512-BF16/AMX (a 2.8x slower step where emulated), else fp32
+precision: auto      # bf16 on a CPU with AVX512-BF16/AMX, else fp32 (emulated bf16 trains far slower)
 channels_last: true
-convs_fp32: false     # bf16 convs too: fwd+bwd 3-5x faster than fp32 on AMX (micro-step 3.1 -> 2.2 s); true keeps them fp32
+convs_fp32: false     # convs under bf16 autocast too (faster than fp32 convs on AMX); true keeps them fp32
 data:
   kind: homography
-  sources: [../shared/data, "skimage:all"]
+  sources: [data, "skimage:all"]  # photo folders (--data DIR replaces them) and scikit-image's photos
   # whole scenes held out for validation (different images, not just different warps)
   holdout: [st_pauls_cathedral, united_states_capitol, cour_carree_markers, seq-04, "skimage:coffee",
             "skimage:chelsea", "skimage:astronaut"]

@@ -14,7 +14,7 @@ from vmatcher_hloc import cli
 from vmatcher_hloc.api import resolve_precision
 from vmatcher_hloc.demo import disparity_errors
 from vmatcher_hloc.errors import CheckpointError, ImageError
-from vmatcher_hloc.images import load_grayscale, prepare, to_original
+from vmatcher_hloc.images import load_and_preprocess, load_gray255, to_original
 
 from tests.helpers import FIXTURES
 
@@ -23,7 +23,7 @@ T_CKPT = FIXTURES / "parity_T" / "vmatcher_T_random.ckpt"
 
 @pytest.fixture(scope="module")
 def matcher():
-    return vmatcher_hloc.load_model("vmatcher-t", weights=T_CKPT, precision="fp32", device="cpu", thr=0.0)
+    return vmatcher_hloc.load_model("T", weights=T_CKPT, precision="fp32", device="cpu", thr=0.0)
 
 
 @pytest.fixture()
@@ -38,11 +38,40 @@ def image_files(tmp_path):
     return p0, p1
 
 
-def test_random_init_warns_loudly() -> None:
-    assert vmatcher_hloc.api.resolve_weights("vmatcher-b", None) is None  # nothing shipped for B
-    with pytest.warns(UserWarning, match="RANDOM weights"):
-        m = vmatcher_hloc.load_model("vmatcher-b", weights=None, precision="fp32", device="cpu")
-    assert m.weights == "random"
+def test_random_weights_only_when_asked_by_name(caplog) -> None:
+    with caplog.at_level("WARNING"):
+        m = vmatcher_hloc.load_model("B", weights="random", precision="fp32", device="cpu")
+    assert m.weights == "random" and m.variant == "B" and "random weights" in caplog.text
+    with pytest.raises(ValueError, match="weights must be one of official, shipped, random"):
+        vmatcher_hloc.load_model("T", weights=None)
+
+
+def test_shipped_weights_for_a_variant_without_a_file_is_one_line_naming_those_that_have_one(capsys) -> None:
+    with pytest.raises(CheckpointError, match=r"no shipped weights for VMatcher-B \(shipped: T\)"):
+        vmatcher_hloc.load_model("B", weights="shipped")
+    code = cli.main(["match-pair", "a.png", "b.png", "--variant", "B", "--weights", "shipped"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "shipped: T" in err
+
+
+def test_load_model_defaults_to_the_official_weights(monkeypatch, tmp_path) -> None:
+    """The default is the paper's weights; offline without a cached file that is a one-line error naming the
+    cache path and the shipped alternative (nothing falls back silently)."""
+    from vmatcher_hloc import weights
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    monkeypatch.setenv(weights.GDRIVE_URL_ENV, "http://127.0.0.1:9")  # nothing listens: refused at once
+    with pytest.raises(weights.WeightsDownloadError) as err:
+        vmatcher_hloc.load_model(device="cpu")
+    message = str(err.value)
+    assert len(message.splitlines()) == 1
+    assert str(weights.official_path("B")) in message and "weights='shipped'" in message
+
+
+def test_variant_names() -> None:
+    assert vmatcher_hloc.load_model("vmatcher-t", weights=T_CKPT, device="cpu").variant == "T"
+    with pytest.raises(ValueError, match="unknown VMatcher variant 'Q'"):
+        vmatcher_hloc.load_model("Q", weights="random")
 
 
 def test_match_paths_and_arrays_agree(matcher, image_files) -> None:
@@ -52,7 +81,7 @@ def test_match_paths_and_arrays_agree(matcher, image_files) -> None:
     gray1 = cv2.imread(str(p1), cv2.IMREAD_GRAYSCALE)
     from_arrays = matcher.match(gray0[..., None], gray1.astype(np.float32) / 255.0)
     rgb0 = cv2.cvtColor(cv2.imread(str(p0)), cv2.COLOR_BGR2RGB)
-    assert np.abs(load_grayscale(rgb0) - gray0 / 255.0).max() <= 1 / 255 + 1e-6  # RGB arrays -> same gray
+    assert np.abs(load_gray255(rgb0) - gray0).max() <= 1 + 1e-6  # RGB arrays -> same gray
     assert len(from_paths["scores"]) > 0
     np.testing.assert_allclose(from_paths["keypoints0"], from_arrays["keypoints0"], atol=1e-4)
     np.testing.assert_allclose(from_paths["keypoints1"], from_arrays["keypoints1"], atol=1e-4)
@@ -78,7 +107,7 @@ def test_keypoints_are_in_original_pixels(matcher, monkeypatch) -> None:
 
 
 def test_resize_max_and_multiple_of_8() -> None:
-    prep = prepare(np.zeros((500, 741), np.float32), resize_max=320)
+    prep = load_and_preprocess(np.zeros((500, 741), np.float32), resize_max=320)
     assert prep.tensor.shape[-2:] == (216, 320)
     np.testing.assert_allclose(prep.scale, [741 / 320, 500 / 216])
     np.testing.assert_allclose(to_original(np.array([[319.5, 215.5]]), prep.scale), [[740.5, 499.5]], atol=1e-4)
@@ -89,16 +118,16 @@ def test_resize_force_enlarges_and_maps_back() -> None:
     enlarged image maps back onto the same feature of the original (centre-origin convention)."""
     image = np.zeros((100, 150), np.float32)
     image[40:60, 70:90] = 1.0  # a bright square, centre (79.5, 49.5)
-    assert prepare(image, resize_max=300).tensor.shape[-2:] == (96, 144)  # no enlarging without force
-    prep = prepare(image, resize_max=300, resize_force=True)
+    assert load_and_preprocess(image, resize_max=300).tensor.shape[-2:] == (96, 144)  # no enlarging without force
+    prep = load_and_preprocess(image, resize_max=300, resize_force=True)
     assert prep.tensor.shape[-2:] == (200, 296)
-    big = prep.tensor[0, 0].numpy()
-    assert big.min() >= 0.0 and big.max() <= 1.0  # cubic overshoot clipped
+    big = prep.tensor[0].numpy()
+    assert big.min() >= 0.0 and big.max() <= 1.0 + 1e-6  # cubic overshoot clipped
     ys, xs = np.mgrid[:200, :296]
     centroid = [(xs * big).sum() / big.sum(), (ys * big).sum() / big.sum()]
     np.testing.assert_allclose(to_original(np.array([centroid]), prep.scale)[0], [79.5, 49.5], atol=0.02)
     with pytest.raises(ImageError, match="resize_force needs resize_max"):
-        prepare(image, resize_force=True, name="a.png")
+        load_and_preprocess(image, resize_force=True, name="a.png")
 
 
 def test_match_reports_processed_sizes(matcher, monkeypatch) -> None:
@@ -122,7 +151,7 @@ def test_bad_images(tmp_path, matcher) -> None:
     corrupt = tmp_path / "corrupt.jpg"
     corrupt.write_bytes(b"not a jpeg at all")
     with pytest.raises(ImageError, match="cannot read image .*corrupt.jpg"):
-        load_grayscale(corrupt)
+        load_gray255(corrupt)
     with pytest.raises(ImageError, match="at least 32 px"):
         matcher.match(np.zeros((20, 100), np.uint8), np.zeros((64, 64), np.uint8))
     with pytest.raises(ImageError, match="expected a HxW or HxWx3 image"):
@@ -135,14 +164,14 @@ def test_bad_images(tmp_path, matcher) -> None:
 
 def test_wrong_variant_checkpoint() -> None:
     with pytest.raises(CheckpointError) as err:
-        vmatcher_hloc.load_model("vmatcher-b", weights=T_CKPT, precision="fp32", device="cpu")
+        vmatcher_hloc.load_model("B", weights=T_CKPT, precision="fp32", device="cpu")
     message = str(err.value)
     assert "vmatcher_T_random.ckpt" in message and "vmatcher-t" in message and "missing" in message
 
 
 def test_load_model_from_checkpoint_detects_variant() -> None:
     m = vmatcher_hloc.load_model_from_checkpoint(T_CKPT, precision="fp32", device="cpu")
-    assert m.name == "vmatcher-t" and len(m.net.vim_layers) == 14
+    assert m.variant == "T" and len(m.net.vim_layers) == 14
 
 
 def test_precision_resolution() -> None:
@@ -197,6 +226,36 @@ def test_cli_errors_are_one_line(tmp_path, capsys) -> None:
     code = cli.main(["match-pair", str(tmp_path / "x.png"), str(tmp_path / "x.png"), "--weights", str(bad)])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "bad.ckpt" in err and len(err.splitlines()) == 1
+
+
+def test_model_calls_leave_the_callers_tf32_flags_alone(monkeypatch) -> None:
+    """Exact fp32 on CUDA turns TF32 off only inside the model's calls (faked CUDA device), and loading a
+    model never touches the flags."""
+    from vmatcher_hloc.api import exact_fp32_matmuls
+
+    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", True)
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", True)
+    vmatcher_hloc.load_model("T", weights=T_CKPT, device="cpu", precision="fp32")
+    assert torch.backends.cuda.matmul.allow_tf32 and torch.backends.cudnn.allow_tf32
+    with exact_fp32_matmuls(torch.device("cuda"), "fp32"):
+        assert not torch.backends.cuda.matmul.allow_tf32 and not torch.backends.cudnn.allow_tf32
+    assert torch.backends.cuda.matmul.allow_tf32 and torch.backends.cudnn.allow_tf32
+    with exact_fp32_matmuls(torch.device("cuda"), "fp16"):
+        assert torch.backends.cuda.matmul.allow_tf32
+
+
+def test_scores_are_confidences_in_both_modes(image_files) -> None:
+    """``scores`` mean one thing: a confidence in [0, 1]; Opt mode's logits come under their own name."""
+    p0, p1 = image_files
+    full = vmatcher_hloc.load_model("T", weights=T_CKPT, device="cpu", precision="fp32", thr=0.0).match(p0, p1)
+    opt = vmatcher_hloc.load_model("T", weights=T_CKPT, device="cpu", precision="fp32", opt=True,
+                                   thr=-1e9).match(p0, p1)
+    for out in (full, opt):
+        assert len(out["scores"]) > 0 and out["scores"].min() >= 0 and out["scores"].max() <= 1
+    assert "logits" in opt and "logits" not in full
+    order = np.argsort(opt["logits"])
+    assert np.all(np.diff(opt["scores"][order]) >= 0)  # a monotone map of the logits
+    np.testing.assert_allclose(opt["scores"], 1 / (1 + np.exp(-(opt["logits"] + 1e9))), rtol=1e-6)
 
 
 def test_disparity_errors() -> None:

@@ -14,8 +14,10 @@ import torch
 from torch import nn
 
 from vmatcher_hloc.checkpoint import (count_parameters, detect_variant, inspect_state, load_weights,
-                                      official_layout, read_checkpoint, read_state_dict, save_state_dict)
+                                      read_checkpoint, read_state_dict, save_state_dict)
 from vmatcher_hloc.errors import CheckpointError
+
+from tests.helpers import official_layout
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 PARITY = SHARED / "fixtures" / "parity"

@@ -150,10 +150,8 @@ def test_hloc_style_call_with_the_real_model(hloc):
     from hloc.utils.base_model import dynamic_load
     conf = plugin.confs["vmatcher_aachen-t"]
     model_cls = dynamic_load(hloc.matchers, conf["model"]["name"])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # random weights until trained weights ship
-        model = model_cls({**conf["model"], "match_threshold": 0.0}).eval().to("cpu")
-    assert model.conf["name"] == "vmatcher" and model.conf["weights"] == "T" and model.conf["opt"] is False
+    model = model_cls({**conf["model"], "weights": "random", "match_threshold": 0.0}).eval().to("cpu")
+    assert model.conf["name"] == "vmatcher" and model.conf["variant"] == "T" and model.conf["opt"] is False
     rng = np.random.default_rng(0)
     import cv2
     im0 = torch.from_numpy(cv2.GaussianBlur(rng.uniform(0, 1, (72, 96)), (0, 0), 1.5).astype(np.float32))[None, None]

@@ -1,6 +1,5 @@
 """hloc preprocessing (spec §5), confs (§2), the VMatcher adapter (§9.3/9.4), end to end with the real model."""
 
-import warnings
 
 import cv2
 import h5py
@@ -10,7 +9,8 @@ import torch
 
 from tests.test_matching_fakes import make_scene, write_pairs_file
 from tests.test_matching_layout import check_layout, compare_with_reference
-from vmatcher_hloc.matching import confs, dense, get_conf, main
+from vmatcher_hloc import images
+from vmatcher_hloc.matching import CONF_NAMES, DEFAULT_MODEL_CONF, confs, dense, get_conf, main
 
 
 def aa_bilinear_reference(image: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
@@ -29,16 +29,6 @@ def aa_bilinear_reference(image: np.ndarray, out_h: int, out_w: int) -> np.ndarr
     return weights(image.shape[0], out_h) @ image.astype(np.float64) @ weights(image.shape[1], out_w).T
 
 
-def test_resize_tensor_is_torchvision_antialiased_bilinear():
-    rng = np.random.default_rng(0)
-    img = rng.uniform(0, 1, (77, 123)).astype(np.float32)
-    out = dense.resize_tensor(torch.from_numpy(img)[None], (72, 120))[0].numpy()
-    assert out.shape == (72, 120)
-    assert np.abs(out - aa_bilinear_reference(img, 72, 120)).max() < 1e-5
-    same = torch.from_numpy(img)[None]
-    assert dense.resize_tensor(same, (77, 123)) is same  # no-op when unchanged
-
-
 @pytest.mark.parametrize("w,h,resize_max,expected_size", [
     (1080, 695, 1184, (1080, 688)),  # no resize (never upscale), floor to multiples of 8
     (1080, 695, 1024, (1024, 656)),  # INTER_AREA to 1024 x round(658.96)=659, then floor -> 656
@@ -47,8 +37,8 @@ def test_resize_tensor_is_torchvision_antialiased_bilinear():
 ])
 def test_preprocess_sizes_and_scale(w, h, resize_max, expected_size):
     img = (np.random.default_rng(1).uniform(0, 255, (h, w))).astype(np.uint8)
-    conf = dense.SimpleNamespace(**{**dense.DEFAULT_PREPROCESSING, "resize_max": resize_max})
-    tensor, scale = dense.preprocess(img, conf)
+    prepared = images.preprocess(img.astype(np.float32), resize_max)
+    tensor, scale = prepared.tensor, prepared.scale
     assert tensor.shape == (1, expected_size[1], expected_size[0]) and tensor.dtype == torch.float32
     assert scale.dtype == np.float64 and np.array_equal(scale, np.array([w, h]) / np.array(expected_size))
     # the two hloc steps, done by hand
@@ -63,9 +53,34 @@ def test_preprocess_sizes_and_scale(w, h, resize_max, expected_size):
 
 def test_scale_keypoints_convention():
     k = torch.tensor([[0.0, 0.0], [9.5, 3.5]])
-    out = dense.scale_keypoints(k, np.array([2.0, 4.0]))
+    out = images.to_original(k, np.array([2.0, 4.0]))
     assert torch.allclose(out, torch.tensor([[0.5, 1.5], [19.5, 15.5]]))  # (k + 0.5) * s - 0.5
-    assert torch.equal(dense.scale_keypoints(k, np.array([1.0, 1.0])), k + 0.5 - 0.5)
+    assert torch.equal(images.to_original(k, np.array([1.0, 1.0])), k + 0.5 - 0.5)
+    assert np.array_equal(images.to_original(k.numpy(), np.array([2.0, 4.0])), out.numpy())
+
+
+def test_same_image_same_keypoints_through_every_path(tmp_path, real_model):
+    """One preprocessing: Matcher.match on files, on arrays, and the dense pass into HDF5 give the same
+    keypoints for the same images and resize_max (the dense pass runs the network with the images swapped)."""
+    names = ["a.png", "b.png"]
+    root = make_scene(tmp_path / "images", names, size=(150, 110))
+    matcher = real_model.matcher
+    from_files = matcher.match(root / "a.png", root / "b.png", resize_max=96)
+    gray = [cv2.imread(str(root / n), cv2.IMREAD_GRAYSCALE) for n in names]
+    from_arrays = matcher.match(gray[0], gray[1], resize_max=96)
+    pairs_path = write_pairs_file(tmp_path / "pairs.txt", [("b.png", "a.png")])  # hloc image0 = refined side
+    conf = get_conf("vmatcher")
+    conf["preprocessing"]["resize_max"] = 96
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(dense.MATCHERS, "vmatcher", lambda c: real_model)
+        _, matches = main(conf, pairs_path, root, tmp_path / "out", max_kps=None)
+    with h5py.File(matches, "r") as fd:
+        grp = fd["b.png/a.png"]
+        k_b, k_a = grp["keypoints0"][()], grp["keypoints1"][()]
+    assert len(from_files["scores"]) > 5
+    for out in (from_arrays, {"keypoints0": k_a, "keypoints1": k_b}):
+        assert np.array_equal(out["keypoints0"], from_files["keypoints0"])
+        assert np.array_equal(out["keypoints1"], from_files["keypoints1"])
 
 
 def test_confs_follow_spec_table():
@@ -74,37 +89,35 @@ def test_confs_follow_spec_table():
         assert conf["model"]["name"] == "vmatcher" and conf["preprocessing"]["grayscale"] is True
         assert conf["preprocessing"]["dfactor"] == 8
     a = confs["vmatcher_aachen"]
-    assert (a["output"], a["model"]["weights"], a["preprocessing"]["resize_max"], a["max_error"], a["cell_size"]) \
-        == ("matches-vmatcher_aachen", "B", 1184, 2, 8)
+    assert (a["output"], a["model"]["variant"], a["model"]["weights"], a["preprocessing"]["resize_max"],
+            a["max_error"], a["cell_size"]) == ("matches-vmatcher_aachen", "B", "official", 1184, 2, 8)
     i = confs["vmatcher_inloc"]
     assert (i["output"], i["preprocessing"]["resize_max"], i["max_error"], i["cell_size"]) == \
         ("matches-vmatcher_inloc", 800, 2, 8)
     assert (confs["vmatcher"]["max_error"], confs["vmatcher"]["cell_size"]) == (1, 1)
     assert (confs["vmatcher_superpoint"]["max_error"], confs["vmatcher_superpoint"]["cell_size"]) == (4, 4)
     t = confs["vmatcher_aachen-t-opt"]
-    assert t["model"]["weights"] == "T" and t["model"]["opt"] is True and t["output"] == "matches-vmatcher_aachen-t-opt"
-    assert confs["vmatcher_aachen-b"] == confs["vmatcher_aachen"]
-    assert confs["vmatcher_inloc-b-opt"] == confs["vmatcher_inloc-opt"]
-    assert len({c["output"] for c in confs.values()}) == 4 * 4  # base (= -b), -t, -opt (= -b-opt), -t-opt
+    assert t["model"]["variant"] == "T" and t["model"]["opt"] is True and t["output"] == "matches-vmatcher_aachen-t-opt"
+    assert confs["vmatcher_aachen-b"]["model"] == confs["vmatcher_aachen"]["model"]
+    assert confs["vmatcher_inloc-b-opt"]["model"] == confs["vmatcher_inloc-opt"]["model"]
+    assert CONF_NAMES == ["vmatcher", "vmatcher_aachen", "vmatcher_superpoint", "vmatcher_inloc"]
+    assert all(confs[n]["model"] == DEFAULT_MODEL_CONF for n in CONF_NAMES)  # every base conf: B, official
+    assert len({c["output"] for c in confs.values()}) == len(confs)  # files of different models never mix
     with pytest.raises(ValueError, match="unknown dense conf"):
         get_conf("loftr")
 
 
-def test_resolve_model_weights_semantics():
-    assert dense.resolve_model({"weights": "B"}) == ("vmatcher-b", None)
-    assert dense.resolve_model({"weights": "t", "checkpoint": "official"}) == ("vmatcher-t", "official")
-    assert dense.resolve_model({"weights": None}) == ("vmatcher-b", None)
-    assert dense.resolve_model({"weights": "official", "variant": "T"}) == ("vmatcher-t", "official")
-    assert dense.resolve_model({"weights": "/x/ckpt.pt", "variant": "T"}) == ("vmatcher-t", "/x/ckpt.pt")
-    with pytest.raises(ValueError, match="variant"):
-        dense.resolve_model({"weights": "/x/ckpt.pt", "variant": "Q"})
+def test_model_conf_keys_are_checked():
+    with pytest.raises(ValueError, match=r"unknown keys in the VMatcher model conf: \['checkpoint'\]"):
+        dense.VMatcherDense({"name": "vmatcher", "variant": "T", "checkpoint": "x.pt"})
+    with pytest.raises(ValueError, match="unknown VMatcher variant 'Q'"):
+        dense.VMatcherDense({"name": "vmatcher", "variant": "Q", "weights": "random"})
 
 
 @pytest.fixture(scope="module")
 def real_model():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # random weights
-        return dense.VMatcherDense({"name": "vmatcher", "weights": "T", "match_threshold": 0.0, "device": "cpu"})
+    return dense.VMatcherDense({"name": "vmatcher", "variant": "T", "weights": "random", "match_threshold": 0.0,
+                                "device": "cpu", "precision": "fp32"})
 
 
 def test_vmatcher_adapter_contract(real_model):
@@ -150,7 +163,7 @@ def test_end_to_end_real_model(tmp_path, real_model, monkeypatch):
     pairs = [(names[0], names[1]), (names[0], names[2]), (names[1], names[2])]
     pairs_path = write_pairs_file(tmp_path / "pairs-e2e.txt", pairs)
     conf = get_conf("vmatcher_aachen-t")
-    conf["model"].update(match_threshold=0.0, device="cpu")
+    conf["model"].update(weights="random", match_threshold=0.0, device="cpu", precision="fp32")
     conf["preprocessing"]["resize_max"] = 96
     monkeypatch.setitem(dense.MATCHERS, "vmatcher", lambda c: real_model)  # reuse the loaded network
     feats, matches = main(conf, pairs_path, images, tmp_path / "out", max_kps=8192)

@@ -11,7 +11,9 @@ from tests.test_matching_reference import ref_merge
 from vmatcher_hloc import cli
 from vmatcher_hloc.errors import ImageError
 from vmatcher_hloc.matching import core, main
-from vmatcher_hloc.matching.h5io import find_pair, get_matches, names_to_pair, names_to_pair_old, walk_h5
+from vmatcher_hloc.h5io import find_pair, get_matches, names_to_pair, names_to_pair_old
+
+from tests.helpers import walk_h5
 
 DB = ["db/a.png", "db/b.png", "db/sub dir/c d.png", "db/e.png"]
 QUERIES = ["query/day/q 1.png", "query/night/q2.png"]

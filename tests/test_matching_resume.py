@@ -1,10 +1,9 @@
-"""Resume safety (spec §6.1): SIGKILL a matching run at any point, rerun, get exactly the uninterrupted files."""
+"""Resume safety: SIGKILL a matching run at any point, rerun, get exactly the uninterrupted files."""
 
 import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import h5py
@@ -21,7 +20,8 @@ SCRIPT = r"""
 import json, os, signal, sys
 sys.path.insert(0, sys.argv[1])
 from pathlib import Path
-from vmatcher_hloc.matching import core, h5io, main
+from vmatcher_hloc import h5io
+from vmatcher_hloc.matching import core, main
 args = json.loads(sys.argv[2])
 core.FLUSH_PAIRS = 3
 mode = args["mode"]
@@ -32,6 +32,13 @@ if mode == "kill-in-commit":  # die right after the features file was swapped in
         if str(dst) == args["features"]:
             os.kill(os.getpid(), signal.SIGKILL)
     h5io.os.replace = replace
+if mode == "kill-in-dense":  # die right after the second staging chunk is on disk
+    real_flush = h5io.Staging.flush
+    def flush(self):
+        real_flush(self)
+        if len(list(self.dir.glob("dense-*.h5"))) >= 2:
+            os.kill(os.getpid(), signal.SIGKILL)
+    h5io.Staging.flush = flush
 if mode == "kill-in-write":  # die while writing the temporary matches file
     real_write = core.write_pair
     count = [0]
@@ -68,10 +75,6 @@ def setup(tmp_path_factory):
     return tmp, images, pairs_path, conf, h5_content(feats), h5_content(matches), len(pairs)
 
 
-def slow(conf):  # same matches, but slow enough to be killed while matching
-    return {**conf, "model": {**conf["model"], "sleep": 0.05}}
-
-
 def spawn(mode, conf, pairs_path, images, out):
     args = dict(mode=mode, conf=conf, pairs=str(pairs_path), images=str(images), out=str(out),
                 features=str(out / f"feats_{conf['output']}.h5"))
@@ -92,21 +95,15 @@ def rerun_and_compare(setup, out, conf=None):
 def test_sigkill_during_dense_matching_then_rerun(setup):
     tmp, images, pairs_path, conf, _, _, n_pairs = setup
     out = tmp / "killed-dense"
-    conf = slow(conf)
-    proc = spawn("normal", conf, pairs_path, images, out)
+    proc = spawn("kill-in-dense", conf, pairs_path, images, out)
+    proc.wait(timeout=120)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]
     staging = out / f"{conf['output']}_{pairs_path.stem}.h5.partial"
-    deadline = time.time() + 90
-    while len(list(staging.glob("dense-*.h5"))) < 2:
-        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
-        assert time.time() < deadline, "matching subprocess made no progress"
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL
-    staged = len(list(staging.glob("dense-*.h5")))
-    assert 2 <= staged < (n_pairs + 2) // 3  # killed midway: some pairs staged, not all
+    assert len(list(staging.glob("dense-*.h5"))) == 2 < n_pairs / 3  # killed midway: 2 chunks of 3 pairs staged
+    before = FakeDense.calls
     assert not (out / f"{conf['output']}_{pairs_path.stem}.h5").exists()  # nothing half-written
     rerun_and_compare(setup, out, conf)
+    assert FakeDense.calls - before == n_pairs - 6  # the rerun matched only what was not staged
 
 
 @pytest.mark.parametrize("mode", ["kill-in-write", "kill-in-commit"])

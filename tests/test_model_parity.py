@@ -131,8 +131,8 @@ def test_public_api_fused_T(case: str, mode: str) -> None:
     pred = matcher.match_tensors(inputs[f"{case}/image0"], inputs[f"{case}/image1"])
     torch.testing.assert_close(pred["keypoints0"], expected[f"{case}/{mode}/mkpts0_f"], atol=1e-3, rtol=0)
     torch.testing.assert_close(pred["keypoints1"], expected[f"{case}/{mode}/mkpts1_f"], atol=1e-3, rtol=0)
-    torch.testing.assert_close(pred["scores"], expected[f"{case}/{mode}/mconf"],
-                               atol=1e-4 if mode == "opt" else 1e-8, rtol=0)
+    raw = pred["logits"] if mode == "opt" else pred["scores"]  # Opt: scores are sigmoid(logit - thr)
+    torch.testing.assert_close(raw, expected[f"{case}/{mode}/mconf"], atol=1e-4 if mode == "opt" else 1e-8, rtol=0)
 
 
 def test_bf16_logits_close_to_fp32() -> None:

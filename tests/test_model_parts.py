@@ -49,7 +49,7 @@ def test_config_overrides_by_name() -> None:
     assert VMatcherConfig().coarse.thr == 0.1  # presets do not mutate defaults
     with pytest.raises(ValueError, match="unknown VMatcher config field 'thrs'"):
         get_config("vmatcher-t", thrs=0.2)
-    with pytest.raises(ValueError, match="unknown model"):
+    with pytest.raises(ValueError, match="unknown VMatcher variant"):
         get_config("vmatcher-x")
 
 

@@ -17,7 +17,7 @@ pytestmark = pytest.mark.skipif(shipped_weights("vmatcher-t") is None, reason="n
 
 @pytest.fixture(scope="module")
 def matcher():
-    return vmatcher_hloc.load_model("vmatcher-t", precision="fp32", device="cpu")
+    return vmatcher_hloc.load_model("T", weights="shipped", precision="fp32", device="cpu")
 
 
 def test_held_out_photo_under_a_known_homography(matcher) -> None:

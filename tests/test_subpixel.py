@@ -130,7 +130,7 @@ def test_hloc_conf_selects_the_subpixel_mode(tmp_path) -> None:
     from vmatcher_hloc.matching.dense import VMatcherDense
 
     path = save_state_dict(VMatcher(get_config("vmatcher-t")), tmp_path / "soft.pt", meta={"subpixel": "softargmax"})
-    conf = {"name": "vmatcher", "weights": "T", "checkpoint": str(path), "device": "cpu"}
+    conf = {"name": "vmatcher", "variant": "T", "weights": str(path), "device": "cpu"}
     assert VMatcherDense(conf).net.config.fine.subpixel == "softargmax"
     assert VMatcherDense({**conf, "subpixel": "reference"}).net.config.fine.subpixel == "reference"
 
@@ -138,10 +138,10 @@ def test_hloc_conf_selects_the_subpixel_mode(tmp_path) -> None:
 def test_cli_flag_overrides_the_weights_mode(tmp_path) -> None:
     import argparse
 
-    from vmatcher_hloc.api import model_from_args
+    from vmatcher_hloc.cli import model_from_args
 
     path = save_state_dict(VMatcher(get_config("vmatcher-t")), tmp_path / "soft.pt", meta={"subpixel": "softargmax"})
-    args = argparse.Namespace(model="vmatcher-t", weights=str(path), device="cpu", precision="fp32", opt=False,
+    args = argparse.Namespace(variant="T", weights=str(path), device="cpu", precision="fp32", opt=False,
                               subpixel=None)
     assert model_from_args(args).net.config.fine.subpixel == "softargmax"
     args.subpixel = "reference"

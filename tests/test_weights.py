@@ -16,10 +16,13 @@ import pytest
 import torch
 
 from vmatcher_hloc import cli, weights
-from vmatcher_hloc.checkpoint import official_layout, save_state_dict
-from vmatcher_hloc.errors import CheckpointError, WeightsDownloadError
+from vmatcher_hloc.checkpoint import save_state_dict
 
-T_ID = weights.OFFICIAL["vmatcher-t"].drive_id
+from tests.helpers import official_layout
+from vmatcher_hloc.errors import CheckpointError, WeightsDownloadError
+from vmatcher_hloc.registry import MODELS
+
+T_ID = MODELS["T"].official.drive_id
 
 WARNING_PAGE = """<!DOCTYPE html><html><head><title>Google Drive - Virus scan warning</title></head><body>
 <p>Google Drive can't scan this file for viruses.</p>
@@ -149,15 +152,15 @@ def test_download_old_endpoint_cookie_and_base_url_argument(drive, payload, monk
 
 def test_direct_download_and_cli(drive, payload, capsys):
     drive.mode = "direct"
-    assert cli.main(["weights", "download", "vmatcher-t"]) == 0
+    assert cli.main(["weights", "download", "T"]) == 0
     out = capsys.readouterr().out
     assert f"{len(payload)} bytes  sha256 {hashlib.sha256(payload).hexdigest()}" in out
     assert (weights.cache_dir() / "vmatcher-t_official.ckpt").read_bytes() == payload
     assert cli.main(["weights", "list"]) == 0
     out = capsys.readouterr().out
     assert str(weights.cache_dir() / "vmatcher-t_official.ckpt") in out
-    assert "vmatcher-b      no        yes        not downloaded" in out
-    assert "vmatcher-t-bi   no        none       -" in out
+    assert f"B        vmatcher-b     no       yes       not downloaded (goes to {weights.official_path('B')})" in out
+    assert "T-Bi     vmatcher-t-bi  no       none      -" in out
 
 
 def test_corrupted_cache_is_detected_and_force_repairs(drive, payload):
@@ -186,7 +189,7 @@ def test_hand_placed_file_gets_a_sidecar(drive, payload):
     ("quota", r"page without a download link \(Google Drive - Quota exceeded"),
     ("truncated", r"could not download .*IncompleteRead|cut short"),
     ("html_file", r"sent an HTML page instead of the checkpoint"),
-    ("error500", r"could not download the official vmatcher-t weights .*HTTP Error 500"),
+    ("error500", r"could not download the official VMatcher-T weights .*HTTP Error 500"),
 ])
 def test_download_failures(drive, mode, pattern):
     drive.mode = mode
@@ -195,6 +198,7 @@ def test_download_failures(drive, mode, pattern):
     msg = str(err.value)
     assert f"https://drive.google.com/file/d/{T_ID}/view" in msg
     assert str(weights.cache_dir() / "vmatcher-t_official.ckpt") in msg and "\n" not in msg
+    assert "weights='shipped'" in msg  # the offline alternative
     assert _files(weights.cache_dir()) == []  # no partial file left behind
 
 
@@ -205,11 +209,11 @@ def test_network_failure(monkeypatch, tmp_path):
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     sock.close()  # nothing listens there now
-    with pytest.raises(WeightsDownloadError, match=r"could not download the official vmatcher-b weights.*"
+    with pytest.raises(WeightsDownloadError, match=r"could not download the official VMatcher-B weights.*"
                                                    r"refused.*download it by hand from https://drive.google.com"):
         weights.resolve_official("vmatcher-b", base_url=f"http://127.0.0.1:{port}", progress=False)
     assert _files(weights.cache_dir()) == []
-    assert cli.main(["weights", "download", "vmatcher-b", "--url", f"http://127.0.0.1:{port}"]) == 2
+    assert cli.main(["weights", "download", "B", "--url", f"http://127.0.0.1:{port}"]) == 2
 
 
 def test_gdown_is_used_when_installed(monkeypatch, tmp_path, payload):
@@ -230,7 +234,7 @@ def test_gdown_is_used_when_installed(monkeypatch, tmp_path, payload):
 
 
 def test_no_official_bi_weights():
-    with pytest.raises(CheckpointError, match=r"no official weights for 'vmatcher-t-bi'"):
+    with pytest.raises(CheckpointError, match=r"no official weights for VMatcher-T-Bi: only B, T were released"):
         weights.resolve_official("vmatcher-t-bi")
 
 
@@ -239,17 +243,19 @@ def test_no_official_bi_weights():
 
 def test_resolve_weights(monkeypatch, tmp_path):
     monkeypatch.setattr(weights, "WEIGHTS_DIR", tmp_path / "pkg_weights")
-    assert weights.shipped_weights("vmatcher-t") is None
-    assert weights.resolve_weights("vmatcher-t", None) is None  # caller warns: random init
-    with pytest.raises(CheckpointError, match=r"no shipped weights for 'vmatcher-t'"):
-        weights.resolve_weights("vmatcher-t", "shipped")
-    shipped = tmp_path / "pkg_weights" / weights.SHIPPED["vmatcher-t"]
+    assert weights.shipped_weights("T") is None
+    with pytest.raises(ValueError, match="weights must be one of"):
+        weights.resolve_weights("T", None)
+    assert weights.resolve_weights("T", "random") is None
+    with pytest.raises(CheckpointError, match=r"no shipped weights for VMatcher-T"):
+        weights.resolve_weights("T", "shipped")
+    shipped = tmp_path / "pkg_weights" / MODELS["T"].shipped.filename
     shipped.parent.mkdir()
     shipped.write_bytes(b"x")
-    assert weights.resolve_weights("vmatcher-t", None) == shipped
     assert weights.resolve_weights("vmatcher-t", "shipped") == shipped
-    assert weights.resolve_weights("vmatcher-b", None) is None
+    assert weights.resolve_weights("T", "Shipped") == shipped
     monkeypatch.setattr(weights, "resolve_official", lambda name: tmp_path / f"{name}.official")
+    assert weights.resolve_weights("B", "official") == tmp_path / "B.official"
     assert weights.resolve_weights("vmatcher-b", "official") == tmp_path / "vmatcher-b.official"
     assert weights.resolve_weights("vmatcher-b", str(shipped)) == shipped
     assert weights.resolve_weights("vmatcher-b", shipped) == shipped

@@ -1,8 +1,11 @@
 """vmatcher-hloc: the VMatcher semi-dense matcher for hloc / COLMAP pipelines.
 
 >>> import vmatcher_hloc
->>> matcher = vmatcher_hloc.load_model("vmatcher-t")          # shipped weights
->>> pred = matcher.match("a.jpg", "b.jpg", resize_max=1024)   # keypoints0/1 (N, 2), scores (N,)
+>>> matcher = vmatcher_hloc.load_model("T", weights="shipped")  # or weights="official" (the default)
+>>> pred = matcher.match("a.jpg", "b.jpg", resize_max=1024)     # keypoints0/1 (N, 2), scores (N,) in [0, 1]
+
+Importing the package sets two process settings unless they are already set (``VMATCHER_TUNE_PROCESS=0``
+skips both): ``OMP_WAIT_POLICY=PASSIVE`` and glibc's malloc thresholds (see :mod:`vmatcher_hloc.runtime`).
 """
 
 __version__ = "0.1.0"

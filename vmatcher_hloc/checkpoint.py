@@ -2,14 +2,15 @@
 
 Accepted files (all read with ``torch.load(weights_only=True)`` on the CPU):
 
-* the official Lightning checkpoint ``{'state_dict': {'matcher.<key>': tensor}, ...}`` (spec §7; one leading
+* the official Lightning checkpoint ``{'state_dict': {'matcher.<key>': tensor}, ...}`` (one leading
   ``matcher.`` is stripped, other Lightning entries such as ``optimizer_states`` are ignored);
 * a bare state_dict ``{'<key>': tensor}``;
 * our own format, written by :func:`save_state_dict`: the official layout (``'state_dict'`` with the
   ``matcher.`` prefix, so the reference loader accepts it too) plus a JSON-like ``'meta'`` dict.
 
-Keys are the unfused reference names of spec Appendix A. Floating tensors are returned as float32 (the
-parity fixtures store float16; fp16 -> fp32 is exact).
+Keys are the reference's unfused names (``backbone.block_N.layer.conv/bn.*``, ``vim_layers.N.model.*``,
+``norm_i``/``norm_f``, ``fine_preprocess.*``). Floating tensors are returned
+as float32 (the parity fixtures store float16; fp16 -> fp32 is exact).
 """
 
 from __future__ import annotations
@@ -31,19 +32,13 @@ import torch
 
 from .config import allocate_layers
 from .errors import CheckpointError
+from .registry import variant_of
 
 logger = logging.getLogger(__name__)
 
 PREFIX = "matcher."
 FORMAT = "vmatcher-hloc/1"  # value of meta['format'] in files written by save_state_dict
 
-#: (num_layers, bidirectional) -> preset name
-VARIANTS: dict[tuple[int, bool], str] = {
-    (24, False): "vmatcher-b",
-    (14, False): "vmatcher-t",
-    (24, True): "vmatcher-b-bi",
-    (14, True): "vmatcher-t-bi",
-}
 
 _BUFFER_SUFFIXES = ("running_mean", "running_var", "num_batches_tracked")
 _VIM_KEY = re.compile(r"^vim_layers\.(\d+)\.")
@@ -177,57 +172,8 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, torch.Tensor]:
 # layout
 
 
-def official_layout(num_layers: int = 24, bidirectional: bool = False) -> dict[str, tuple[int, ...]]:
-    """Key -> shape of the reference state_dict (spec Appendix A; default sizes, unfused VGG backbone)."""
-    layout: dict[str, tuple[int, ...]] = {}
-    widths = [(1, 64), (64, 64), (64, 64), (64, 128), (128, 128), (128, 128), (128, 256), (256, 256), (256, 256)]
-    for n, (cin, cout) in enumerate(widths, 1):
-        p = f"backbone.block_{n}.layer."
-        layout[p + "conv.weight"] = (cout, cin, 3, 3)
-        layout[p + "conv.bias"] = (cout,)
-        for name in ("weight", "bias", "running_mean", "running_var"):
-            layout[p + f"bn.{name}"] = (cout,)
-        layout[p + "bn.num_batches_tracked"] = ()
-    d, di, ds, dr = 256, 256 // 2, 16, 16  # d_model; per-branch inner width (d_inner / 2); d_state; dt_rank
-    mamba = {"A_log": (di, ds), "D": (di,), "x_proj.weight": (dr + 2 * ds, di), "dt_proj.weight": (di, dr),
-             "dt_proj.bias": (di,), "conv1d_x.weight": (di, 1, 3), "conv1d_z.weight": (di, 1, 3)}
-    for i, kind in enumerate(allocate_layers(num_layers)):
-        p = f"vim_layers.{i}."
-        if kind.startswith("mamba"):  # reference registration order, Bi tensors interleaved as upstream
-            block = {"A_log": mamba["A_log"], "D": mamba["D"]}
-            if bidirectional:
-                block.update({"A_log_b": mamba["A_log"], "D_b": mamba["D"]})
-            block.update({"in_proj.weight": (d, d), "x_proj.weight": mamba["x_proj.weight"],
-                          "dt_proj.weight": mamba["dt_proj.weight"], "dt_proj.bias": mamba["dt_proj.bias"],
-                          "out_proj.weight": (d, d), "conv1d_x.weight": mamba["conv1d_x.weight"],
-                          "conv1d_z.weight": mamba["conv1d_z.weight"]})
-            if bidirectional:
-                block.update({"conv1d_x_b.weight": mamba["conv1d_x.weight"],
-                              "conv1d_z_b.weight": mamba["conv1d_z.weight"],
-                              "x_proj_b.weight": mamba["x_proj.weight"], "dt_proj_b.weight": mamba["dt_proj.weight"],
-                              "dt_proj_b.bias": mamba["dt_proj.bias"]})
-        elif kind == "mlp":
-            block = {"fc1.weight": (4 * d, d), "fc2.weight": (d, 2 * d)}
-        else:  # self / cross attention
-            block = {"in_proj.weight": (3 * d, d), "out_proj.weight": (d, d)}
-        layout.update({p + "model." + k: v for k, v in block.items()})
-        layout[p + "norm.weight"] = (d,)
-    layout["norm_i.weight"] = (d,)
-    layout["norm_f.weight"] = (d,)
-    f = "fine_preprocess."
-    layout[f + "layer3_outconv.weight"] = (256, 256, 1, 1)
-    for lvl, (cin, cmid, cout) in {2: (128, 256, 128), 1: (64, 128, 64)}.items():
-        layout[f + f"layer{lvl}_outconv.weight"] = (cmid, cin, 1, 1)
-        layout[f + f"layer{lvl}_outconv2.0.weight"] = (cmid, cmid, 3, 3)
-        for name in ("weight", "bias", "running_mean", "running_var"):
-            layout[f + f"layer{lvl}_outconv2.1.{name}"] = (cmid,)
-        layout[f + f"layer{lvl}_outconv2.1.num_batches_tracked"] = ()
-        layout[f + f"layer{lvl}_outconv2.3.weight"] = (cout, cmid, 3, 3)
-    return layout
-
-
 def count_parameters(state: Mapping[str, torch.Tensor]) -> int:
-    """Learned parameters (BN running statistics and ``num_batches_tracked`` excluded, as in spec §4)."""
+    """Learned parameters (BN running statistics and ``num_batches_tracked`` excluded, as the paper counts)."""
     return sum(t.numel() for k, t in state.items() if not k.endswith(_BUFFER_SUFFIXES))
 
 
@@ -264,7 +210,8 @@ def inspect_state(state: Mapping[str, torch.Tensor]) -> StateInfo:
     num_layers = max(blocks) + 1 if blocks else 0
     bidirectional = any(k.endswith(".A_log_b") for k in state)
     bn_fused = any(_FUSED_KEY.match(k) for k in state)
-    variant = VARIANTS.get((num_layers, bidirectional))
+    spec = variant_of(num_layers, bidirectional)
+    variant = spec.name if spec is not None else None
     if variant is not None:
         expected = ["mamba" if k.startswith("mamba") else "attention" if k in ("self", "cross") else k
                     for k in allocate_layers(num_layers)]
@@ -283,7 +230,7 @@ def detect_variant(state: Mapping[str, torch.Tensor]) -> str:
         if info.num_layers == 0:
             what = f"no vim_layers.* keys; {len(state)} entries with top-level names: {found}"
         else:
-            what = f"{info.num_layers} vim_layers (a preset has 14 or 24 with the spec's layer pattern)"
+            what = f"{info.num_layers} vim_layers (a preset has 14 or 24 in the paper's layer pattern)"
         raise CheckpointError(f"not a VMatcher checkpoint layout: {what}")
     return info.variant
 

@@ -1,43 +1,348 @@
-"""``vmatcher-hloc`` command line: one sub-command group per room of the package.
+"""``vmatcher-hloc``: the command line. All argument parsing lives here; commands call the package API.
 
-Each room exposes ``add_subcommands(subparsers)``; a sub-command sets ``func`` (args -> exit code).
-Errors that are the user's fault (bad file, bad image, wrong checkpoint) are printed as one line with a
-non-zero exit code, never as a traceback.
+Errors that are the user's fault (bad file, bad image, wrong checkpoint, no weights offline) are printed as one
+line with exit code 2, never as a traceback (``-v`` shows the traceback).
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
+import json
 import logging
 import sys
+from pathlib import Path
+from typing import Any
 
 from .errors import VMatcherError
+from .precision import PRECISIONS
+from .registry import DEFAULT_VARIANT, DEFAULT_WEIGHTS, MODELS
 
-#: rooms that contribute sub-commands, imported lazily so one broken optional room cannot break the CLI
-ROOMS = (
-    "vmatcher_hloc.api",
-    "vmatcher_hloc.demo",
-    "vmatcher_hloc.weights",
-    "vmatcher_hloc.pairs",
-    "vmatcher_hloc.matching",
-    "vmatcher_hloc.train",
-)
+MODEL_VARIANTS = list(MODELS)
+
+
+# ---------------------------------------------------------------------------------------------------
+# shared arguments
+
+
+def add_model_arguments(parser: argparse.ArgumentParser, variant: str | None = None,
+                        weights: str = DEFAULT_WEIGHTS) -> None:
+    default = variant or f"{DEFAULT_VARIANT}, or the checkpoint's for a path"
+    parser.add_argument("--variant", default=variant, type=_variant,
+                        help=f"model variant: {', '.join(MODEL_VARIANTS)} (default {default})")
+    parser.add_argument("--weights", default=weights,
+                        help=f"official (download + cache), shipped (inside the package, offline), random, or a "
+                             f"checkpoint path (default {weights})")
+    parser.add_argument("--opt", action="store_true", help="Opt coarse matching (thresholded logits)")
+    parser.add_argument("--precision", default="auto", choices=PRECISIONS)
+    parser.add_argument("--subpixel", choices=("reference", "softargmax"),
+                        help="sub-pixel refinement (default: the one the weights record, else reference)")
+    parser.add_argument("--device", default="auto")
+
+
+def _variant(value: str) -> str:
+    from .registry import get_model
+
+    try:
+        return get_model(value).variant
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def add_resize_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--resize-max", type=int, default=None, help="resize so the long side is at most this")
+    parser.add_argument("--resize-force", action="store_true",
+                        help="resize the long side to exactly --resize-max, enlarging too (more precise, slower)")
+
+
+def model_from_args(args: argparse.Namespace):
+    from .api import load_model
+
+    return load_model(args.variant, args.weights, args.device, args.precision, args.opt, subpixel=args.subpixel)
+
+
+def _max_kps(value: str) -> int | None:
+    return None if value.lower() == "none" else int(value)
+
+
+# ---------------------------------------------------------------------------------------------------
+# commands
+
+
+def cmd_match_pair(args: argparse.Namespace) -> int:
+    from .viz import draw_matches, write_image
+
+    matcher = model_from_args(args)
+    images = (args.image0, args.image1)
+    matcher.match(*images, args.resize_max, args.resize_force)  # warm-up (JIT kernels, allocator)
+    result = matcher.match(*images, args.resize_max, args.resize_force)
+    print(f"{len(result['scores'])} matches in {result['time'] * 1000:.0f} ms "
+          f"(VMatcher-{matcher.variant}, {matcher.precision}, {matcher.device}, weights: {matcher.weights})")
+    if args.out:
+        write_image(args.out, draw_matches(images[0], images[1], result["keypoints0"], result["keypoints1"]))
+        print(f"wrote {args.out}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({
+            "image0": str(args.image0), "image1": str(args.image1), "variant": matcher.variant,
+            "weights": matcher.weights, "precision": matcher.precision, "time_s": result["time"],
+            "keypoints0": result["keypoints0"].tolist(), "keypoints1": result["keypoints1"].tolist(),
+            "scores": result["scores"].tolist()}))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    return run_demo(model_from_args(args), args.resize_max, args.resize_force, Path(args.out))
+
+
+def cmd_weights_list(args: argparse.Namespace) -> int:
+    from .weights import cache_dir, describe_cache, shipped_weights
+
+    print(f"cache: {cache_dir()}")
+    print(f"{'variant':<8} {'name':<14} {'shipped':<8} {'official':<9} cached official file")
+    for spec in MODELS.values():
+        shipped = shipped_weights(spec.variant)
+        print(f"{spec.variant:<8} {spec.name:<14} {'yes' if shipped else 'no':<8} "
+              f"{'yes' if spec.official else 'none':<9} {describe_cache(spec)}")
+        if shipped:
+            print(f"{'':<8} shipped: {shipped}")
+    return 0
+
+
+def cmd_weights_download(args: argparse.Namespace) -> int:
+    from .weights import resolve_official, sidecar_path
+
+    path = resolve_official(args.variant, base_url=args.url, force=args.force)
+    data = json.loads(sidecar_path(path).read_text())
+    print(f"{path}  {data['size']} bytes  sha256 {data['sha256']}")
+    return 0
+
+
+def cmd_weights_info(args: argparse.Namespace) -> int:
+    from .weights import inspect_file
+
+    report = inspect_file(args.path, check=not args.no_check)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    for key, value in report.items():
+        if isinstance(value, dict):
+            value = ", ".join(f"{k}={v}" for k, v in value.items())
+        elif isinstance(value, list):
+            value = ", ".join(map(str, value))
+        print(f"{key:<15} {value}")
+    return 0
+
+
+def cmd_match(args: argparse.Namespace) -> int:
+    from .matching import get_conf, main
+
+    conf = get_conf(args.conf)
+    for key in ("variant", "weights", "device", "precision"):
+        if getattr(args, key) is not None:
+            conf["model"][key] = getattr(args, key)
+    if args.opt:
+        conf["model"]["opt"] = True
+    if args.resize_max is not None:
+        conf["preprocessing"]["resize_max"] = args.resize_max
+    features_ref = [Path(p) for p in args.features_ref] if args.features_ref else None
+    feats, matches = main(conf, args.pairs, args.images, args.export, matches=args.matches,
+                          features=args.features, features_ref=features_ref, max_kps=args.max_kps,
+                          overwrite=args.overwrite)
+    print(f"features: {feats}\nmatches: {matches}")
+    return 0
+
+
+def _wrote(pairs: list) -> int:
+    print(f"wrote {len(pairs)} pairs")
+    return 0
+
+
+def cmd_pairs(args: argparse.Namespace) -> int:
+    from . import pairs as P
+
+    if args.pairs_command == "exhaustive":
+        return _wrote(P.pairs_from_exhaustive(args.output, args.image_list, args.features, args.ref_list,
+                                              args.ref_features, args.images, args.ref_images))
+    if args.pairs_command == "sequential":
+        return _wrote(P.pairs_from_sequential(args.output, args.image_list, args.images, args.window,
+                                              args.loop_closure, args.retrieval, args.descriptors, args.num_loc))
+    if args.pairs_command == "covisibility":
+        return _wrote(P.pairs_from_covisibility(args.model, args.output, args.num_matched))
+    if args.retrieval is not None:
+        return _wrote(P.pairs_from_retrieval_file(args.retrieval, args.output, args.num_matched, args.query_prefix))
+    return _wrote(P.pairs_from_retrieval(args.descriptors, args.output, args.num_matched, args.query_prefix,
+                                         args.query_list, args.db_prefix, args.db_list, args.db_model,
+                                         args.db_descriptors))
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .train import export_weights
+
+    if args.action == "export":
+        if len(args.paths) != 2:
+            raise ValueError("usage: vmatcher-hloc train export CKPT OUT")
+        out = export_weights(args.paths[0], args.paths[1], args.dtype)
+        print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
+        return 0
+    if args.paths:
+        raise ValueError(f"unexpected arguments {args.paths}; did you mean 'train export CKPT OUT'?")
+    if args.config is None:
+        raise ValueError("train needs --config CONFIG.yaml")
+    from .train.trainer import Trainer, load_config, use_photo_folders
+
+    cfg = load_config(args.config, args.set)
+    if args.data:
+        use_photo_folders(cfg.data, args.data)
+    if args.run_dir:
+        cfg.run_dir = str(Path(args.run_dir).resolve())
+    trainer = Trainer(cfg, args.config)
+    if args.resume:
+        trainer.resume(args.resume)
+    trainer.run()
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------------
+# the parser
+
+
+def _add_names_arguments(p: argparse.ArgumentParser, ref: bool = False) -> None:
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--images", type=Path, help="image folder (all images below it, sorted)")
+    g.add_argument("--image-list", type=Path, help="text file with one image name per line")
+    g.add_argument("--features", type=Path, help="hloc features file (its image names)")
+    if ref:
+        r = p.add_mutually_exclusive_group()
+        r.add_argument("--ref-images", type=Path)
+        r.add_argument("--ref-list", type=Path)
+        r.add_argument("--ref-features", type=Path)
+
+
+def _add_pairs_parser(subparsers: Any) -> None:
+    p = subparsers.add_parser("pairs", help="write image pairs (hloc pairs format)")
+    p.set_defaults(func=cmd_pairs)
+    sub = p.add_subparsers(dest="pairs_command", required=True)
+    e = sub.add_parser("exhaustive", help="all pairs, or queries x references")
+    e.add_argument("--output", type=Path, required=True)
+    _add_names_arguments(e, ref=True)
+    s = sub.add_parser("sequential", help="each image with the next N (video order)")
+    s.add_argument("--output", type=Path, required=True)
+    g = s.add_mutually_exclusive_group(required=True)
+    g.add_argument("--images", type=Path)
+    g.add_argument("--image-list", type=Path)
+    s.add_argument("--window", type=int, default=5)
+    s.add_argument("--loop-closure", action="store_true", help="the sequence is a loop: wrap around the ends")
+    s.add_argument("--descriptors", type=Path, help="global descriptors for retrieval loop closure")
+    s.add_argument("--retrieval", type=Path, help="ranked retrieval pairs for loop closure")
+    s.add_argument("--num-loc", type=int, default=5, help="retrieved loop-closure images per image")
+    c = sub.add_parser("covisibility", help="top-k covisible images in a COLMAP model")
+    c.add_argument("--model", type=Path, required=True)
+    c.add_argument("--output", type=Path, required=True)
+    c.add_argument("--num-matched", type=int, required=True)
+    r = sub.add_parser("retrieval", help="top-k by global descriptors, or top-k of a retrieval pairs file")
+    r.add_argument("--output", type=Path, required=True)
+    r.add_argument("--num-matched", type=int, required=True)
+    src = r.add_mutually_exclusive_group(required=True)
+    src.add_argument("--descriptors", type=Path, help="hloc global-descriptor file")
+    src.add_argument("--retrieval", type=Path, help="ranked pairs file (e.g. pairs-query-netvlad50.txt)")
+    r.add_argument("--query-prefix", nargs="+")
+    r.add_argument("--query-list", type=Path)
+    r.add_argument("--db-prefix", nargs="+")
+    r.add_argument("--db-list", type=Path)
+    r.add_argument("--db-model", type=Path)
+    r.add_argument("--db-descriptors", type=Path)
+
+
+def _add_match_parser(subparsers: Any) -> None:
+    from .matching.confs import CONF_NAMES, confs
+
+    p = subparsers.add_parser("match", help="dense matching of image pairs to hloc features/matches HDF5 files")
+    p.add_argument("--images", type=Path, required=True, help="image root (names in the pairs are relative to it)")
+    p.add_argument("--pairs", type=Path, required=True, help="pairs file ('name0 name1' per line)")
+    p.add_argument("--export", type=Path, required=True, help="output folder")
+    p.add_argument("--conf", default="vmatcher", choices=list(confs), metavar="CONF",
+                   help=f"dense conf: {', '.join(CONF_NAMES)} (default vmatcher)")
+    p.add_argument("--variant", type=_variant, default=None, help="model variant (default: the conf's)")
+    p.add_argument("--weights", default=None,
+                   help="official, shipped, random or a checkpoint path (default: the conf's, official)")
+    p.add_argument("--opt", action="store_true", help="Opt coarse matching")
+    p.add_argument("--features-ref", type=Path, nargs="+", help="reference features (keypoints kept fixed)")
+    p.add_argument("--max-kps", type=_max_kps, default=8192, help="keypoints kept per image, or 'none'")
+    p.add_argument("--overwrite", action="store_true", help="recompute every pair")
+    p.add_argument("--matches", type=Path, default=None, help="matches file (default: <output>_<pairs stem>.h5)")
+    p.add_argument("--features", type=Path, default=None, help="features file (needs --matches)")
+    p.add_argument("--device", default=None)
+    p.add_argument("--precision", default=None, choices=PRECISIONS)
+    p.add_argument("--resize-max", type=int, default=None)
+    p.set_defaults(func=cmd_match)
+
+
+def _add_weights_parser(subparsers: Any) -> None:
+    from .registry import official_variants
+
+    parser = subparsers.add_parser("weights", help="list, download and inspect VMatcher weights")
+    actions = parser.add_subparsers(dest="action", required=True)
+    p = actions.add_parser("list", help="variants, shipped/official weights and the cache")
+    p.set_defaults(func=cmd_weights_list)
+    p = actions.add_parser("download", help="download an official checkpoint into the cache")
+    p.add_argument("variant", type=_variant, help=f"one of {', '.join(official_variants())}")
+    p.add_argument("--force", action="store_true", help="download again even when cached")
+    p.add_argument("--url", default=None, help="Google Drive base URL (default $VMATCHER_HLOC_GDRIVE_URL or Drive)")
+    p.set_defaults(func=cmd_weights_download)
+    p = actions.add_parser("info", help="entries, variant, dtypes and parameter count of a weights file")
+    p.add_argument("path")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--no-check", action="store_true", help="skip the strict load into the model")
+    p.set_defaults(func=cmd_weights_info)
+
+
+def _add_train_parser(subparsers: Any) -> None:
+    p = subparsers.add_parser("train", help="train VMatcher, or export trained weights",
+                              description="Train VMatcher from a YAML config (resumable), or export a "
+                                          "training checkpoint as shippable fp16 weights:\n"
+                                          "  vmatcher-hloc train --config CONFIG [--data PHOTOS] [--resume CKPT]\n"
+                                          "  vmatcher-hloc train export CKPT OUT.pt",
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("action", nargs="?", choices=["run", "export"], default="run")
+    p.add_argument("paths", nargs="*", help="export: CKPT OUT")
+    p.add_argument("--config", help="training YAML config (configs/train_*.yaml)")
+    p.add_argument("--data", action="append", default=[], metavar="DIR",
+                   help="photo folder for the homography pairs, in place of the folders in the config's "
+                        "data.sources (its skimage: entries stay); repeatable")
+    p.add_argument("--run-dir", help="where checkpoints and logs go (default: the config's run_dir)")
+    p.add_argument("--resume", help="continue from this checkpoint (weights, optimizer, counters)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config entry, e.g. optim.total_steps=40000 (repeatable)")
+    p.add_argument("--dtype", default="float16", choices=["float16", "float32"], help="export precision")
+    p.set_defaults(func=cmd_train)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vmatcher-hloc", description=__doc__.splitlines()[0])
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging, tracebacks on errors")
     subparsers = parser.add_subparsers(dest="command", required=True)
-    for room in ROOMS:
-        try:
-            module = importlib.import_module(room)
-        except ModuleNotFoundError as err:
-            if err.name == room:  # room not written yet
-                continue
-            raise
-        if hasattr(module, "add_subcommands"):
-            module.add_subcommands(subparsers)
+
+    p = subparsers.add_parser("demo", help="match the Middlebury stereo pair and score it against ground truth")
+    add_model_arguments(p, variant="T", weights="shipped")
+    add_resize_arguments(p)
+    p.add_argument("--out", default="demo_matches.png", help="match picture to write")
+    p.set_defaults(func=cmd_demo)
+
+    p = subparsers.add_parser("match-pair", help="match two images, draw and/or export the matches")
+    p.add_argument("image0", type=Path)
+    p.add_argument("image1", type=Path)
+    add_model_arguments(p)
+    add_resize_arguments(p)
+    p.add_argument("--out", type=Path, default=None, help="match picture (PNG/JPG)")
+    p.add_argument("--json", type=Path, default=None, help="write keypoints and scores as JSON")
+    p.set_defaults(func=cmd_match_pair)
+
+    _add_match_parser(subparsers)
+    _add_pairs_parser(subparsers)
+    _add_weights_parser(subparsers)
+    _add_train_parser(subparsers)
     return parser
 
 

@@ -1,7 +1,7 @@
 """VMatcher configuration: one dataclass tree, named presets, name-based overrides.
 
-Field names follow the upstream dataclasses (see docs in ../shared/docs/VMATCHER_SPEC.md §2) so that a
-value from the paper or the reference code can be looked up by name. Nothing derived is stored: derived
+Field names follow the upstream dataclasses so that a value from the paper or the reference code can be
+looked up by name. Nothing derived is stored: derived
 quantities (d_inner, dt_rank, layer pattern, ...) are properties computed from the current values.
 """
 
@@ -11,6 +11,8 @@ import dataclasses
 import math
 from dataclasses import dataclass, field, fields
 from typing import Any
+
+from .registry import get_model
 
 LAYER_TYPES = ("mamba_v", "mamba_v_s", "mlp", "self", "cross")
 
@@ -79,7 +81,7 @@ class FineMatchingConfig:
     fine_window_size: int = 8
     local_regress_temperature: float = 10.0
     local_regress_slicedim: int = 8
-    # sub-pixel step for image 1: "reference" = the 3x3 soft-argmax of stage 2 (spec §5.11, parity default);
+    # sub-pixel step for image 1: "reference" = the reference's 3x3 soft-argmax of stage 2 (parity default);
     # "softargmax" = a 3x3 soft-argmax of the stage-1 logits centred on the stage-1 match, at the same
     # temperature as stage 2 (no parameters)
     subpixel: str = "reference"
@@ -126,7 +128,7 @@ def _field_index(cfg: VMatcherConfig) -> dict[str, Any]:
 
 def allocate_layers(num_layers: int, att_ratio: float = 0.17, mlp_ratio: float = 0.40,
                     cross_only: bool = False, switch: bool = True) -> list[str]:
-    """Upstream ``allocate_auto``: spread attention, then MLP blocks evenly among Mamba blocks (spec §3)."""
+    """Upstream ``allocate_auto``: spread attention, then MLP blocks evenly among Mamba blocks."""
     pattern = ["mamba_v"] * num_layers
     n_att = round(att_ratio * num_layers)
     n_mamba = num_layers - n_att
@@ -160,23 +162,14 @@ def allocate_layers(num_layers: int, att_ratio: float = 0.17, mlp_ratio: float =
     return pattern
 
 
-PRESETS: dict[str, dict[str, Any]] = {
-    "vmatcher-b": dict(num_layers=24),
-    "vmatcher-t": dict(num_layers=14),
-    "vmatcher-b-bi": dict(num_layers=24, bidirectional=True),
-    "vmatcher-t-bi": dict(num_layers=14, bidirectional=True),
-}
-
-#: Opt mode (spec §1, §2.4): same weights, logits thresholded, similarity under autocast.
+#: Opt mode: same weights, coarse logits thresholded instead of the dual softmax, similarity under autocast.
 OPT_OVERRIDES: dict[str, Any] = dict(skip_softmax=True, fp16matmul=True, thr=10.0)
 
 
-def get_config(name: str = "vmatcher-t", opt: bool = False, **overrides: Any) -> VMatcherConfig:
-    """Build the config of a named preset; ``opt`` switches coarse matching to the Opt variant."""
-    key = name.lower()
-    if key not in PRESETS:
-        raise ValueError(f"unknown model {name!r}; choose one of {', '.join(PRESETS)}")
-    settings = dict(PRESETS[key])
+def get_config(variant: str = "T", opt: bool = False, **overrides: Any) -> VMatcherConfig:
+    """The config of a registry variant (``"T"`` or ``"vmatcher-t"``); ``opt`` switches coarse matching to
+    the Opt variant; ``overrides`` set fields by name."""
+    settings = dict(get_model(variant).preset)
     if opt:
         settings.update(OPT_OVERRIDES)
     settings.update(overrides)

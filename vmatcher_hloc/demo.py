@@ -3,7 +3,6 @@ the matches against its ground-truth disparity (x_right = x_left - d; invalid pi
 
 from __future__ import annotations
 
-import argparse
 import logging
 from pathlib import Path
 from typing import Any
@@ -49,24 +48,23 @@ def evaluate(result: dict[str, Any], disparity: np.ndarray) -> dict[str, float]:
     }
 
 
-def run_demo(args: argparse.Namespace) -> int:
-    import cv2
-
-    from .api import draw_matches, model_from_args
+def run_demo(matcher, resize_max: int | None = None, resize_force: bool = False,
+             out: Path = Path("demo_matches.png")) -> int:
+    """Match the motorcycle pair with ``matcher``, print its accuracy against ground truth, draw the matches."""
+    from .viz import draw_matches, write_image
 
     left, right, disparity = stereo_pair()
-    matcher = model_from_args(args)
-    matcher.match(left, right, args.resize_max, args.resize_force)  # warm-up: JIT kernels, allocator
-    result = matcher.match(left, right, args.resize_max, args.resize_force)
+    matcher.match(left, right, resize_max, resize_force)  # warm-up: JIT kernels, allocator
+    result = matcher.match(left, right, resize_max, resize_force)
     stats = evaluate(result, disparity)
     errors = stats.pop("errors")
-    print(f"Middlebury motorcycle (scikit-image), {left.shape[1]}x{left.shape[0]} px, model {matcher.name}, "
+    print(f"Middlebury motorcycle (scikit-image), {left.shape[1]}x{left.shape[0]} px, VMatcher-{matcher.variant}, "
           f"weights: {matcher.weights}, precision {matcher.precision} on {matcher.device}, "
           f"sub-pixel refinement: {matcher.net.config.fine.subpixel}")
     if result["processed_sizes"][0] != result["sizes"][0]:
         w, h = result["processed_sizes"][0]
-        how = (f"--resize-max {args.resize_max}{' --resize-force' if args.resize_force else ''}"
-               if args.resize_max else "sides floored to multiples of 8")
+        how = (f"--resize-max {resize_max}{' --resize-force' if resize_force else ''}"
+               if resize_max else "sides floored to multiples of 8")
         print(f"  matched at {w}x{h} px ({how}); keypoints mapped back to the original")
     print(f"  matches: {stats['matches']}  (with valid GT disparity: {stats['with_gt']})")
     print(f"  time: {result['time'] * 1000:.0f} ms per pair (network forward, after one warm-up run)")
@@ -76,21 +74,8 @@ def run_demo(args: argparse.Namespace) -> int:
     if matcher.weights == "random":
         print("  NOTE: random weights - these numbers only show the plumbing works.")
     correct = np.where(np.isfinite(errors), errors <= 3, False)
-    canvas = draw_matches(cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), cv2.cvtColor(right, cv2.COLOR_RGB2GRAY),
-                          result["keypoints0"], result["keypoints1"], correct, max_lines=300)
-    out = Path(args.out)
+    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), canvas):
-        raise ValueError(f"cannot write picture {out}")
+    write_image(out, draw_matches(left, right, result["keypoints0"], result["keypoints1"], correct, max_lines=300))
     print(f"  picture ({min(300, len(errors))} of the matches; green: within 3 px of GT, red: wrong or no GT): {out}")
     return 0
-
-
-def add_subcommands(subparsers: Any) -> None:
-    from .api import add_model_arguments, add_resize_arguments
-
-    p = subparsers.add_parser("demo", help="match the Middlebury stereo pair and score it against GT")
-    add_model_arguments(p)
-    add_resize_arguments(p)
-    p.add_argument("--out", default="demo_matches.png", help="match picture to write")
-    p.set_defaults(func=run_demo)

@@ -31,7 +31,7 @@ import types
 from typing import Any, Dict
 
 from .matching.confs import confs as _confs
-from .matching.dense import DEFAULT_MODEL_CONF
+from .matching.confs import DEFAULT_MODEL_CONF
 
 MODULE = "hloc.matchers.vmatcher"
 

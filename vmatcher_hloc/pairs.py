@@ -13,7 +13,6 @@ covisibility in a COLMAP model (top-k images by shared 3D points, as hloc's ``pa
 
 from __future__ import annotations
 
-import argparse
 import logging
 from collections import defaultdict
 from pathlib import Path
@@ -21,11 +20,12 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from .errors import VMatcherError
+from .errors import ImageError, VMatcherError
+from .h5io import list_h5_names, names_with_dataset, read_named_datasets
+from .images import list_images as _list_image_files
 
 logger = logging.getLogger(__name__)
 
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
 Pair = Tuple[str, str]
 
 
@@ -86,15 +86,14 @@ def write_pairs(pairs: Iterable[Pair], output: Union[str, Path]) -> List[Pair]:
     return pairs
 
 
-def list_images(image_dir: Union[str, Path]) -> List[str]:
+def list_images(image_dir: str | Path) -> list[str]:
     """Image files under ``image_dir`` (recursive), as sorted ``/``-separated names relative to it."""
-    image_dir = Path(image_dir)
-    if not image_dir.is_dir():
-        raise FileNotFoundError(f"image folder not found: {image_dir}")
-    names = sorted(p.relative_to(image_dir).as_posix() for p in image_dir.rglob("*")
-                   if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+    try:
+        names, _ = _list_image_files(image_dir)
+    except ImageError as err:
+        raise FileNotFoundError(str(err)) from None
     if not names:
-        raise PairsError(f"no images ({', '.join(IMAGE_EXTENSIONS)}) found in {image_dir}")
+        raise PairsError(f"no images found in {image_dir}")
     return names
 
 
@@ -119,7 +118,6 @@ def _names(image_list=None, image_dir=None, features=None, what="image list") ->
     if image_dir is not None:
         return list_images(image_dir)
     if features is not None:
-        from .matching.h5io import list_h5_names
         return list_h5_names(features)
     return None
 
@@ -198,36 +196,10 @@ def _in_window(i: int, j: int, n: int, window: int, loop: bool) -> bool:
 
 
 def _read_descriptors(paths: Sequence[Path], names: Sequence[str], key: str = "global_descriptor") -> np.ndarray:
-    import h5py
-
-    name2file = {}
-    for i, path in enumerate(paths):
-        with h5py.File(str(path), "r") as fd:
-            def visit(name, obj, i=i):
-                if isinstance(obj, h5py.Dataset) and name.rsplit("/", 1)[-1] == key:
-                    name2file[obj.parent.name.strip("/")] = i
-            fd.visititems(visit)
-    missing = [n for n in names if n not in name2file]
-    if missing:
-        raise PairsError(f"no {key} for {len(missing)} images, e.g. {', '.join(missing[:5])}")
-    handles = [h5py.File(str(p), "r") for p in paths]
     try:
-        return np.stack([handles[name2file[n]][n][key][()] for n in names]).astype(np.float32)
-    finally:
-        for h in handles:
-            h.close()
-
-
-def _h5_names_with(path: Path, key: str = "global_descriptor") -> List[str]:
-    import h5py
-
-    names = []
-    with h5py.File(str(path), "r") as fd:
-        def visit(name, obj):
-            if isinstance(obj, h5py.Dataset) and name.rsplit("/", 1)[-1] == key:
-                names.append(obj.parent.name.strip("/"))
-        fd.visititems(visit)
-    return sorted(names)
+        return read_named_datasets(list(paths), list(names), key).astype(np.float32)
+    except KeyError as err:
+        raise PairsError(str(err.args[0])) from None
 
 
 def _retrieve(descriptors, query_names, db_names, num_matched, db_descriptors=None,
@@ -281,11 +253,11 @@ def pairs_from_retrieval(descriptors: Path, output: Path, num_matched: int, quer
         rec = pycolmap.Reconstruction(str(db_model))
         db_names = [img.name for _, img in sorted(rec.images.items())]
     else:
-        db_all = sorted({n for p in db_files for n in _h5_names_with(p)})
+        db_all = sorted({n for p in db_files for n in names_with_dataset(p, "global_descriptor")})
         db_names = _select(db_all, db_prefix, db_list)
     if not db_names:
         raise PairsError("Could not find any database image.")
-    query_names = _select(_h5_names_with(Path(descriptors)), query_prefix, query_list)
+    query_names = _select(names_with_dataset(Path(descriptors), "global_descriptor"), query_prefix, query_list)
     ranked = _retrieve(descriptors, query_names, db_names, num_matched, db_files)
     return write_pairs([(q, r) for q in query_names for r in ranked[q]], output)
 
@@ -353,73 +325,3 @@ def pairs_from_covisibility(model: Union[Path, "pycolmap.Reconstruction"], outpu
         order = np.lexsort((other, -count))[:num_matched]
         pairs.extend((names[image_id], names[ids[j]]) for j in other[order])
     return write_pairs(pairs, output)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# CLI
-
-def _add_names_arguments(p: argparse.ArgumentParser, ref: bool = False) -> None:
-    g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--images", type=Path, help="image folder (all images below it, sorted)")
-    g.add_argument("--image-list", type=Path, help="text file with one image name per line")
-    g.add_argument("--features", type=Path, help="hloc features file (its image names)")
-    if ref:
-        r = p.add_mutually_exclusive_group()
-        r.add_argument("--ref-images", type=Path)
-        r.add_argument("--ref-list", type=Path)
-        r.add_argument("--ref-features", type=Path)
-
-
-def _done(pairs: List[Pair]) -> int:
-    print(f"wrote {len(pairs)} pairs")
-    return 0
-
-
-def add_subcommands(subparsers) -> None:
-    p = subparsers.add_parser("pairs", help="write image pairs (hloc pairs format)")
-    sub = p.add_subparsers(dest="pairs_command", required=True)
-
-    e = sub.add_parser("exhaustive", help="all pairs, or queries x references")
-    e.add_argument("--output", type=Path, required=True)
-    _add_names_arguments(e, ref=True)
-    e.set_defaults(func=lambda a: _done(pairs_from_exhaustive(
-        a.output, a.image_list, a.features, a.ref_list, a.ref_features, a.images, a.ref_images)))
-
-    s = sub.add_parser("sequential", help="each image with the next N (video order)")
-    s.add_argument("--output", type=Path, required=True)
-    g = s.add_mutually_exclusive_group(required=True)
-    g.add_argument("--images", type=Path)
-    g.add_argument("--image-list", type=Path)
-    s.add_argument("--window", type=int, default=5)
-    s.add_argument("--loop-closure", action="store_true", help="the sequence is a loop: wrap around the ends")
-    s.add_argument("--descriptors", type=Path, help="global descriptors for retrieval loop closure")
-    s.add_argument("--retrieval", type=Path, help="ranked retrieval pairs for loop closure")
-    s.add_argument("--num-loc", type=int, default=5, help="retrieved loop-closure images per image")
-    s.set_defaults(func=lambda a: _done(pairs_from_sequential(
-        a.output, a.image_list, a.images, a.window, a.loop_closure, a.retrieval, a.descriptors, a.num_loc)))
-
-    c = sub.add_parser("covisibility", help="top-k covisible images in a COLMAP model")
-    c.add_argument("--model", type=Path, required=True)
-    c.add_argument("--output", type=Path, required=True)
-    c.add_argument("--num-matched", type=int, required=True)
-    c.set_defaults(func=lambda a: _done(pairs_from_covisibility(a.model, a.output, a.num_matched)))
-
-    r = sub.add_parser("retrieval", help="top-k by global descriptors, or top-k of a retrieval pairs file")
-    r.add_argument("--output", type=Path, required=True)
-    r.add_argument("--num-matched", type=int, required=True)
-    src = r.add_mutually_exclusive_group(required=True)
-    src.add_argument("--descriptors", type=Path, help="hloc global-descriptor file")
-    src.add_argument("--retrieval", type=Path, help="ranked pairs file (e.g. pairs-query-netvlad50.txt)")
-    r.add_argument("--query-prefix", nargs="+")
-    r.add_argument("--query-list", type=Path)
-    r.add_argument("--db-prefix", nargs="+")
-    r.add_argument("--db-list", type=Path)
-    r.add_argument("--db-model", type=Path)
-    r.add_argument("--db-descriptors", type=Path)
-
-    def run_retrieval(a) -> int:
-        if a.retrieval is not None:
-            return _done(pairs_from_retrieval_file(a.retrieval, a.output, a.num_matched, a.query_prefix))
-        return _done(pairs_from_retrieval(a.descriptors, a.output, a.num_matched, a.query_prefix, a.query_list,
-                                          a.db_prefix, a.db_list, a.db_model, a.db_descriptors))
-    r.set_defaults(func=run_retrieval)

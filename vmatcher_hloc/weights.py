@@ -1,18 +1,15 @@
-"""Where VMatcher weights come from: shipped with the package, the official Google Drive files, or a path.
+"""Where VMatcher weights come from: the official release, the files shipped in the package, or a path.
 
-* Official B/T checkpoints (spec §1) are downloaded once into :func:`cache_dir` and checked on every later
-  use against the size and sha256 recorded next to them (``<file>.json``). The download uses ``gdown`` when
-  it is installed, else plain ``urllib`` with Google Drive's "can't scan for viruses" confirm page handled.
-  The Drive base URL can be redirected (``VMATCHER_HLOC_GDRIVE_URL`` or ``base_url=``), which the tests use
-  to serve a checkpoint from 127.0.0.1.
-* Shipped weights live in ``vmatcher_hloc/weights/`` (registry :data:`SHIPPED`).
-
-CLI: ``vmatcher-hloc weights {list, download NAME, info PATH}``.
+* Official checkpoints (registry :data:`~vmatcher_hloc.registry.MODELS`) are downloaded once into
+  :func:`cache_dir` and checked on every later use against the size and sha256 recorded next to them
+  (``<file>.json``). The download uses ``gdown`` when it is installed, else plain ``urllib`` with Google
+  Drive's "can't scan for viruses" confirm page handled. The Drive base URL can be redirected
+  (``VMATCHER_HLOC_GDRIVE_URL`` or ``base_url=``), which the tests use to serve a checkpoint from 127.0.0.1.
+* Shipped weights live in ``vmatcher_hloc/weights/``.
 """
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import hashlib
 import http.client
@@ -33,36 +30,14 @@ from typing import Any
 
 import torch
 
-from .checkpoint import count_parameters, inspect_state, read_checkpoint
 from .errors import CheckpointError, WeightsDownloadError
+from .registry import DEFAULT_WEIGHTS, MODELS, WEIGHT_SOURCES, ModelSpec, OfficialSource, get_model, shipped_variants
 
 logger = logging.getLogger(__name__)
 
 GDRIVE_URL_ENV = "VMATCHER_HLOC_GDRIVE_URL"
 DEFAULT_GDRIVE_URL = "https://drive.google.com"
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-
-#: model name -> file in WEIGHTS_DIR (weights trained by this project, shipped in the wheel)
-SHIPPED: dict[str, str] = {"vmatcher-t": "vmatcher-t_homography.pt"}
-
-
-@dataclass(frozen=True)
-class OfficialWeights:
-    name: str
-    drive_id: str
-    filename: str
-
-    @property
-    def page(self) -> str:
-        return f"https://drive.google.com/file/d/{self.drive_id}/view"
-
-
-#: the checkpoints released with the paper (spec §1); no Bi checkpoint was released
-OFFICIAL: dict[str, OfficialWeights] = {
-    "vmatcher-b": OfficialWeights("vmatcher-b", "1ENP_DhAihiv5WJrRWoAXmOHUdrddJaxU", "vmatcher-b_official.ckpt"),
-    "vmatcher-t": OfficialWeights("vmatcher-t", "1TRiKdPhGjpQ1F2_O9KJ8CyaPffWfNf61", "vmatcher-t_official.ckpt"),
-}
-KNOWN_MODELS = ("vmatcher-b", "vmatcher-t", "vmatcher-b-bi", "vmatcher-t-bi")
 
 _CHUNK = 1 << 20
 _TIMEOUT_S = 60
@@ -102,9 +77,13 @@ def record(path: Path, source: str, sha256: str | None = None) -> dict[str, Any]
     return data
 
 
-def verify(path: Path, source: str = "unknown") -> Path:
-    """Check a cached file against its sidecar (recording one when absent, e.g. for a hand-placed file)."""
+def verify(path: Path, source: str = "unknown", sha256: str | None = None) -> Path:
+    """Check a cached file against the published ``sha256`` when there is one, else against its sidecar
+    (recording one when absent, e.g. for a hand-placed file)."""
     side = sidecar_path(path)
+    if sha256 is not None and _sha256(path) != sha256:
+        raise WeightsDownloadError(f"{path}: sha256 differs from the published {sha256}: the file is corrupt or "
+                                   f"not the official one; delete it to download it again")
     if not side.exists():
         logger.info("%s: no checksum recorded yet; recording size and sha256 now", path)
         record(path, source)
@@ -243,28 +222,30 @@ def _check_payload(path: Path, source: str) -> None:
         raise WeightsDownloadError(f"{source} sent a file that is not a PyTorch checkpoint")
 
 
-def official_path(name: str, cache: Path | None = None) -> Path:
-    return (cache or cache_dir()) / _official(name).filename
+def official_path(variant: str, cache: Path | None = None) -> Path:
+    """Where the official checkpoint of ``variant`` is (or will be) cached."""
+    return (cache or cache_dir()) / _official(variant).filename
 
 
-def _official(name: str) -> OfficialWeights:
-    key = name.lower()
-    if key not in OFFICIAL:
-        raise CheckpointError(f"no official weights for {name!r}: only {', '.join(OFFICIAL)} were released")
-    return OFFICIAL[key]
+def _official(variant: str) -> OfficialSource:
+    spec = get_model(variant)
+    if spec.official is None:
+        have = ", ".join(s.variant for s in MODELS.values() if s.official is not None)
+        raise CheckpointError(f"no official weights for VMatcher-{spec.variant}: only {have} were released")
+    return spec.official
 
 
-def resolve_official(name: str, base_url: str | None = None, cache: Path | None = None, force: bool = False,
+def resolve_official(variant: str, base_url: str | None = None, cache: Path | None = None, force: bool = False,
                      progress: bool = True, use_gdown: bool | None = None) -> Path:
-    """Path of the official checkpoint of ``name``: the verified cached file, else a fresh download.
+    """Path of the official checkpoint of ``variant``: the verified cached file, else a fresh download.
 
     ``base_url`` (default ``$VMATCHER_HLOC_GDRIVE_URL`` or https://drive.google.com) replaces the Drive
     host; ``gdown`` is used when importable and the host is the real one (``use_gdown`` forces either way).
     """
-    info = _official(name)
-    path = official_path(name, cache)
+    spec, info = get_model(variant), _official(variant)
+    path = official_path(variant, cache)
     if path.exists() and not force:
-        return verify(path, source=f"gdrive:{info.drive_id}")
+        return verify(path, source=f"gdrive:{info.drive_id}", sha256=info.sha256)
     base = (base_url or os.environ.get(GDRIVE_URL_ENV) or DEFAULT_GDRIVE_URL).rstrip("/")
     if use_gdown is None:
         try:
@@ -273,12 +254,14 @@ def resolve_official(name: str, base_url: str | None = None, cache: Path | None 
         except ImportError:
             use_gdown = False
     url = f"{base}/uc?export=download&id={info.drive_id}"
-    manual = (f"download it by hand from {info.page} (or `gdown {info.drive_id}`) and save it as {path}")
+    manual = (f"download it by hand from {info.page} (or `gdown {info.drive_id}`) and save it as {path}; "
+              f"offline, weights='shipped' uses the weights inside the package "
+              f"(variants {', '.join(shipped_variants())})")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".part")
     os.close(fd)
     tmp = Path(tmp_name)
-    logger.info("downloading the official %s weights to %s", info.name, path)
+    logger.info("downloading the official VMatcher-%s weights to %s", spec.variant, path)
     try:
         if use_gdown:
             _download_gdown(info.drive_id, tmp, progress)
@@ -291,11 +274,15 @@ def resolve_official(name: str, base_url: str | None = None, cache: Path | None 
         raise WeightsDownloadError(f"{err}; {manual}") from None
     except (OSError, http.client.HTTPException, ValueError) as err:  # HTTPError, timeouts, refused, cut
         reason = err if isinstance(err, urllib.error.HTTPError) else getattr(err, "reason", None) or err
-        raise WeightsDownloadError(f"could not download the official {info.name} weights from {url} "
+        raise WeightsDownloadError(f"could not download the official VMatcher-{spec.variant} weights from {url} "
                                    f"({type(err).__name__}: {reason}); {manual}") from None
     finally:
         if tmp.exists():
             tmp.unlink()
+    if info.sha256 is not None and (sha or _sha256(path)) != info.sha256:
+        path.unlink()
+        raise WeightsDownloadError(f"the download from {url} does not have the published sha256 {info.sha256}; "
+                                   f"{manual}")
     data = record(path, source=f"gdrive:{info.drive_id}", sha256=sha)
     logger.info("saved %s (%d bytes, sha256 %s)", path, data["size"], data["sha256"])
     return path
@@ -305,35 +292,52 @@ def resolve_official(name: str, base_url: str | None = None, cache: Path | None 
 # resolution
 
 
-def shipped_weights(name: str) -> Path | None:
-    """The weights file shipped in the package for ``name``, or None when there is none."""
-    filename = SHIPPED.get(name.lower())
-    path = WEIGHTS_DIR / filename if filename else None
+def shipped_weights(variant: str) -> Path | None:
+    """The weights file shipped in the package for ``variant``, or None when there is none."""
+    spec = get_model(variant)
+    path = WEIGHTS_DIR / spec.shipped.filename if spec.shipped is not None else None
     return path if path is not None and path.is_file() else None
 
 
-def resolve_weights(name: str, weights: str | os.PathLike | None) -> Path | None:
-    """Turn the ``weights`` argument into a file: None -> shipped weights or None (random init, the caller
-    warns), ``"shipped"`` -> shipped weights (error when absent), ``"official"`` -> :func:`resolve_official`,
-    anything else -> that path (must exist)."""
+def resolve_weights(variant: str, weights: str | os.PathLike = DEFAULT_WEIGHTS) -> Path | None:
+    """The file behind a ``weights`` choice for ``variant``; None for ``"random"``.
+
+    ``"official"`` -> the cached official checkpoint, downloaded on first use; ``"shipped"`` -> the file in
+    the package (an error naming the variants that have one when this one has none); ``"random"`` -> None;
+    anything else -> that path (it must exist).
+    """
     if weights is None:
-        return shipped_weights(name)
-    if isinstance(weights, str) and weights.lower() == "official":
-        return resolve_official(name)
-    if isinstance(weights, str) and weights.lower() == "shipped":
-        path = shipped_weights(name)
+        raise ValueError(f"weights must be one of {', '.join(WEIGHT_SOURCES)} or a path, not None")
+    choice = str(weights).lower() if isinstance(weights, str) else None
+    if choice == "official":
+        return resolve_official(variant)
+    if choice == "random":
+        return None
+    if choice == "shipped":
+        path = shipped_weights(variant)
         if path is None:
-            have = ", ".join(sorted(n for n in SHIPPED if shipped_weights(n))) or "none"
-            raise CheckpointError(f"no shipped weights for {name!r} (shipped: {have}); use weights='official'")
+            have = ", ".join(v for v in shipped_variants() if shipped_weights(v)) or "none"
+            raise CheckpointError(f"no shipped weights for VMatcher-{get_model(variant).variant} "
+                                  f"(shipped: {have}); use weights='official' or a checkpoint path")
         return path
     path = Path(weights).expanduser()
     if not path.is_file():
-        raise CheckpointError(f"{path}: weights file not found (give a path, 'official' or 'shipped')")
+        raise CheckpointError(f"{path}: weights file not found (give a path, or one of "
+                              f"{', '.join(WEIGHT_SOURCES)})")
     return path
 
 
-# ---------------------------------------------------------------------------------------------------
-# CLI
+def describe_cache(spec: ModelSpec) -> str:
+    """One line on the cached official file of ``spec``: its path, 'not downloaded', or a mismatch."""
+    if spec.official is None:
+        return "-"
+    path = official_path(spec.variant)
+    side = sidecar_path(path)
+    if not path.exists():
+        return f"not downloaded (goes to {path})"
+    if side.exists() and _recorded_size(side) != path.stat().st_size:
+        return f"{path} (does not match {side.name}; delete both to download again)"
+    return str(path)
 
 
 def _recorded_size(side: Path) -> int | None:
@@ -343,96 +347,29 @@ def _recorded_size(side: Path) -> int | None:
         return None
 
 
-def _cmd_list(args: argparse.Namespace) -> int:
-    print(f"cache: {cache_dir()}")
-    print(f"{'model':<15} {'shipped':<9} {'official':<10} cached official file")
-    for name in KNOWN_MODELS:
-        shipped = shipped_weights(name)
-        if name in OFFICIAL:
-            path = official_path(name)
-            side = sidecar_path(path)
-            if not path.exists():
-                cached = "not downloaded"
-            elif side.exists() and _recorded_size(side) != path.stat().st_size:
-                cached = f"{path} (does not match {side.name}; delete both to download again)"
-            else:
-                cached = str(path)
-            official = "yes"
-        else:
-            cached, official = "-", "none"
-        print(f"{name:<15} {'yes' if shipped else 'no':<9} {official:<10} {cached}")
-        if shipped:
-            print(f"{'':<15} shipped: {shipped}")
-    return 0
+def inspect_file(path: str | os.PathLike, check: bool = True) -> dict[str, Any]:
+    """What a weights file holds: format, entries, parameters, dtypes, variant, layout, meta and (``check``)
+    whether it loads strictly into its variant."""
+    from .checkpoint import count_parameters, inspect_state, load_weights, read_checkpoint
 
-
-def _cmd_download(args: argparse.Namespace) -> int:
-    path = resolve_official(args.name, base_url=args.url, force=args.force)
-    data = json.loads(sidecar_path(path).read_text())
-    print(f"{path}  {data['size']} bytes  sha256 {data['sha256']}")
-    return 0
-
-
-def _strict_check(ckpt_state: dict, variant: str) -> str:
-    try:
-        from .config import get_config
-        from .model.matcher import VMatcher
-    except ImportError:
-        return "model not available"
-    from .checkpoint import load_weights
-
-    try:
-        load_weights(VMatcher(get_config(variant)), ckpt_state, source="checkpoint")
-    except CheckpointError as err:
-        return f"FAILED: {err}"
-    return "ok"
-
-
-def _cmd_info(args: argparse.Namespace) -> int:
-    ckpt = read_checkpoint(args.path)
+    ckpt = read_checkpoint(path)
     info = inspect_state(ckpt.state)
     report: dict[str, Any] = {
-        "file": str(ckpt.path),
-        "file_size": ckpt.path.stat().st_size,
-        "format": ckpt.kind,
-        "top_level_keys": ckpt.top_level,
-        "entries": len(ckpt.state),
-        "parameters": count_parameters(ckpt.state),
-        "dtypes": ckpt.dtypes,
-        "variant": info.variant,
-        "layout": info.describe(),
+        "file": str(ckpt.path), "file_size": ckpt.path.stat().st_size, "format": ckpt.kind,
+        "top_level_keys": ckpt.top_level, "entries": len(ckpt.state), "parameters": count_parameters(ckpt.state),
+        "dtypes": ckpt.dtypes, "variant": info.variant, "layout": info.describe(),
     }
     if ckpt.meta:
         report["meta"] = ckpt.meta
     if ckpt.stubbed:
         report["unpickled_as_stubs"] = ckpt.stubbed
-    if info.variant and not args.no_check:
-        report["strict_load"] = _strict_check(ckpt.state, info.variant)
-    if args.json:
-        print(json.dumps(report, indent=2))
-        return 0
-    for key, value in report.items():
-        if isinstance(value, dict):
-            value = ", ".join(f"{k}={v}" for k, v in value.items())
-        elif isinstance(value, list):
-            value = ", ".join(map(str, value))
-        print(f"{key:<15} {value}")
-    return 0
+    if info.variant and check:
+        from .config import get_config
+        from .model.matcher import VMatcher
 
-
-def add_subcommands(subparsers: Any) -> None:
-    parser = subparsers.add_parser("weights", help="list, download and inspect VMatcher weights")
-    actions = parser.add_subparsers(dest="action", required=True)
-    p = actions.add_parser("list", help="known models, shipped/official weights and the cache")
-    p.set_defaults(func=_cmd_list)
-    p = actions.add_parser("download", help="download an official checkpoint into the cache")
-    p.add_argument("name", choices=sorted(OFFICIAL))
-    p.add_argument("--force", action="store_true", help="download again even when cached")
-    p.add_argument("--url", default=None, help=f"Google Drive base URL (default ${GDRIVE_URL_ENV} or Drive)")
-    p.set_defaults(func=_cmd_download)
-    p = actions.add_parser("info", help="entries, variant, dtypes and parameter count of a weights file")
-    p.add_argument("path")
-    p.add_argument("--json", action="store_true", help="print the report as JSON")
-    p.add_argument("--no-check", action="store_true", help="skip the strict load into the model")
-    p.set_defaults(func=_cmd_info)
-
+        try:
+            load_weights(VMatcher(get_config(info.variant)), ckpt.state, source="checkpoint")
+            report["strict_load"] = "ok"
+        except CheckpointError as err:
+            report["strict_load"] = f"FAILED: {err}"
+    return report

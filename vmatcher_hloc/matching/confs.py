@@ -1,31 +1,42 @@
 """Dense-matching confs with hloc's keys (``output``, ``model``, ``preprocessing``, ``max_error``, ``cell_size``).
 
-Base confs (spec §2; merging parameters follow hloc's LoFTR confs, resize values follow the VMatcher paper's
-localization setup):
+One conf per use, as hloc's LoFTR confs; the model is chosen by editing the conf's ``model`` dict, as hloc
+users do (``conf["model"]["variant"] = "T"``):
 
-| conf                  | output                        | resize_max | max_error | cell_size | for                |
-|-----------------------|-------------------------------|-----------:|----------:|----------:|--------------------|
-| `vmatcher`            | `matches-vmatcher`            | 1024       | 1         | 1         | small scenes       |
-| `vmatcher_aachen`     | `matches-vmatcher_aachen`     | 1184       | 2         | 8         | Aachen v1.1        |
-| `vmatcher_superpoint` | `matches-vmatcher_superpoint` | 1184       | 4         | 4         | SuperPoint anchors |
-| `vmatcher_inloc`      | `matches-vmatcher_inloc`      | 800        | 2         | 8         | InLoc              |
+| conf                  | resize_max | max_error | cell_size | for                                    |
+|-----------------------|-----------:|----------:|----------:|----------------------------------------|
+| `vmatcher`            | 1024       | 1         | 1         | small scenes, mapping                  |
+| `vmatcher_aachen`     | 1184       | 2         | 8         | Aachen v1.1 and other city-scale maps  |
+| `vmatcher_superpoint` | 1184       | 4         | 4         | anchoring on SuperPoint keypoints      |
+| `vmatcher_inloc`      | 800        | 2         | 8         | InLoc                                  |
 
-Every base conf uses VMatcher-B (``weights: "B"``). Model choices are suffixes: ``-b`` (same as the base), ``-t``
-(VMatcher-T), ``-opt`` (Opt matching: thresholded logits), ``-b-opt``, ``-t-opt``; e.g. ``vmatcher_aachen-t-opt``.
-Each choice has its own ``output`` (``matches-vmatcher_aachen-t-opt``) so files of different models never mix.
-Project decision: ``vmatcher_superpoint`` has its own output name (hloc's ``loftr_superpoint`` reuses
-``loftr_aachen``'s, so the two overwrite each other's files).
+Merging parameters follow hloc's LoFTR confs. ``vmatcher_superpoint`` has its own output name (hloc's
+``loftr_superpoint`` reuses ``loftr_aachen``'s, so the two overwrite each other's files).
 
-``model`` keys: ``name`` ("vmatcher"), ``weights`` ("B"/"T": variant, file from ``checkpoint``: None = shipped
-default (random weights with a warning until trained weights ship), "official" = official download, or a path),
-``opt``, ``match_threshold`` (coarse threshold, None = model default), ``max_num_matches``, ``border_rm``,
-``precision`` ("fp32"; "auto" for Opt confs), ``device`` ("auto").
+Older names with a model suffix (``vmatcher_aachen-t``, ``-opt``, ``-t-opt``, ``-b``, ``-b-opt``) remain as
+aliases: the base conf with that variant / Opt, and an output name of their own.
 """
 
 from __future__ import annotations
 
 import copy
-from typing import Any, Dict
+from typing import Any
+
+from ..registry import DEFAULT_VARIANT, DEFAULT_WEIGHTS
+
+#: the ``model`` dict of every conf; each key is a knob a user may edit
+DEFAULT_MODEL_CONF: dict[str, Any] = {
+    "name": "vmatcher",
+    "variant": DEFAULT_VARIANT,     # "B" | "T" | "B-Bi" | "T-Bi" (vmatcher_hloc.registry)
+    "weights": DEFAULT_WEIGHTS,     # "official" (download + cache) | "shipped" | a checkpoint path | "random"
+    "opt": False,                   # Opt coarse matching: thresholded logits instead of the dual softmax
+    "match_threshold": None,        # coarse threshold; None: the model's (0.1 probability, 10 logits in Opt)
+    "max_num_matches": None,        # keep the top-scoring matches per pair; None: all
+    "border_rm": None,              # coarse cells removed at the border; None: the model's (2)
+    "subpixel": None,               # None: what the weights record; "reference" | "softargmax"
+    "precision": "auto",            # "auto" | "fp32" | "bf16" | "fp16" (vmatcher_hloc.precision)
+    "device": "auto",               # "auto" | "cpu" | "cuda" | ...
+}
 
 _BASE = {
     "vmatcher": dict(resize_max=1024, max_error=1, cell_size=1),
@@ -33,31 +44,37 @@ _BASE = {
     "vmatcher_superpoint": dict(resize_max=1184, max_error=4, cell_size=4),
     "vmatcher_inloc": dict(resize_max=800, max_error=2, cell_size=8),
 }
+CONF_NAMES = list(_BASE)
 
-_CHOICES = {"": ("B", False), "-b": ("B", False), "-t": ("T", False), "-opt": ("B", True),
-            "-b-opt": ("B", True), "-t-opt": ("T", True)}
+_ALIASES = {"-b": ("B", False), "-t": ("T", False), "-opt": ("B", True), "-b-opt": ("B", True),
+            "-t-opt": ("T", True)}
 
 
-def make_conf(base: str, weights: str = "B", opt: bool = False, **model: Any) -> Dict[str, Any]:
-    """A dense conf for a base conf name and a model choice."""
+def make_conf(base: str, output: str | None = None, **model: Any) -> dict[str, Any]:
+    """A dense conf: base conf ``base`` with ``model`` keys set (e.g. ``variant="T", opt=True``)."""
+    if base not in _BASE:
+        raise ValueError(f"unknown base conf {base!r}; choose one of {', '.join(_BASE)}")
+    unknown = sorted(set(model) - set(DEFAULT_MODEL_CONF))
+    if unknown:
+        raise ValueError(f"unknown model keys {unknown}; known: {', '.join(DEFAULT_MODEL_CONF)}")
     b = _BASE[base]
-    suffix = {("B", False): "", ("T", False): "-t", ("B", True): "-opt", ("T", True): "-t-opt"}.get((weights, opt), "")
     return {
-        "output": f"matches-{base}{suffix}",
-        "model": {"name": "vmatcher", "weights": weights, "opt": opt, "precision": "auto" if opt else "fp32",
-                  **model},
+        "output": output or f"matches-{base}",
+        "model": {**DEFAULT_MODEL_CONF, **model},
         "preprocessing": {"grayscale": True, "resize_max": b["resize_max"], "dfactor": 8},
         "max_error": b["max_error"],
         "cell_size": b["cell_size"],
     }
 
 
-confs: Dict[str, Dict[str, Any]] = {f"{base}{choice}": make_conf(base, *_CHOICES[choice])
-                                    for base in _BASE for choice in _CHOICES}
+confs: dict[str, dict[str, Any]] = {name: make_conf(name) for name in _BASE}
+confs.update({f"{base}{suffix}": make_conf(base, f"matches-{base}{suffix}", variant=variant, opt=opt)
+              for base in _BASE for suffix, (variant, opt) in _ALIASES.items()})
 
 
-def get_conf(name: str) -> Dict[str, Any]:
+def get_conf(name: str) -> dict[str, Any]:
     """A deep copy of a named conf (so callers may edit it)."""
     if name not in confs:
-        raise ValueError(f"unknown dense conf {name!r}; choose one of {', '.join(confs)}")
+        raise ValueError(f"unknown dense conf {name!r}; choose one of {', '.join(CONF_NAMES)} "
+                         f"(or a legacy alias such as vmatcher_aachen-t-opt)")
     return copy.deepcopy(confs[name])

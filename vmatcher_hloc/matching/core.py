@@ -30,7 +30,7 @@ from ..errors import ImageError, VMatcherError
 from ..pairs import parse_pairs
 from . import merge
 from .dense import run_dense
-from .h5io import (Staging, check_name, commit, is_complete_pair, list_feature_names, names_to_pair, pair_keys,
+from ..h5io import (Staging, check_name, commit, is_complete_pair, list_feature_names, names_to_pair, pair_keys,
                    start_copy, write_features, write_pair)
 
 logger = logging.getLogger("vmatcher_hloc.matching")

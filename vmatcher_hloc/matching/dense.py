@@ -1,76 +1,28 @@
-"""The dense pass: hloc's image preprocessing (spec §5), the VMatcher model adapter (§9.3-9.4), matching to staging.
+"""The dense pass: images through :mod:`vmatcher_hloc.images`, the VMatcher model adapter, matching to staging.
 
-Preprocessing reproduces hloc's ``ImagePairDataset.preprocess``: cv2 ``INTER_AREA`` to ``resize_max`` (long side,
-Python ``round``), then both sides floored to multiples of ``dfactor`` with torchvision's tensor resize, i.e.
-``interpolate(mode="bilinear", align_corners=False, antialias=True)`` (torchvision is not a dependency).
-Keypoints map back with hloc's ``(k + 0.5) * s - 0.5``.
+Preprocessing is hloc's (see :mod:`vmatcher_hloc.images`); keypoints map back with hloc's ``(k + 0.5) * s - 0.5``.
 """
 
 from __future__ import annotations
 
 import importlib
 import logging
-import warnings
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from types import SimpleNamespace
-from typing import Any, Callable, Dict, Iterable, List, Optional, Tuple
+from typing import Any, Callable, Iterable
 
-import cv2
 import numpy as np
 import torch
 
 from ..errors import ImageError
-from ..images import read_image
-from .h5io import Staging, names_to_pair
+from ..h5io import Staging, names_to_pair
+from ..images import load_and_preprocess, to_original
+from .confs import DEFAULT_MODEL_CONF
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_PREPROCESSING = {"grayscale": True, "resize_max": 1024, "dfactor": 8, "cache_images": False}
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# preprocessing
-
-def resize_tensor(image: torch.Tensor, size: Tuple[int, int]) -> torch.Tensor:
-    """torchvision ``functional.resize(tensor, size=[h, w])`` (bilinear, antialias): no-op if unchanged."""
-    if tuple(image.shape[-2:]) == tuple(size):
-        return image
-    return torch.nn.functional.interpolate(image[None], size=list(size), mode="bilinear", align_corners=False,
-                                           antialias=True)[0]
-
-
-def preprocess(image: np.ndarray, conf: SimpleNamespace) -> Tuple[torch.Tensor, np.ndarray]:
-    """hloc ``ImagePairDataset.preprocess``: uint8 image -> ((C, H', W') float32 in [0, 1], scale (2,) float64)."""
-    image = image.astype(np.float32, copy=False)
-    size = image.shape[:2][::-1]
-    if conf.resize_max:
-        scale = conf.resize_max / max(size)
-        if scale < 1.0:
-            size_new = tuple(int(round(x * scale)) for x in size)
-            image = cv2.resize(image, size_new, interpolation=cv2.INTER_AREA)
-    if conf.grayscale:
-        assert image.ndim == 2, image.shape
-        image = image[None]
-    else:
-        image = image.transpose((2, 0, 1))
-    tensor = torch.from_numpy(image / 255.0).float()
-    size_new = tuple(int(x // conf.dfactor * conf.dfactor) for x in tensor.shape[-2:])
-    if min(size_new) < 8:
-        raise ImageError(f"image too small: {size[0]}x{size[1]} px gives {size_new[1]}x{size_new[0]} after "
-                         f"resizing (dfactor {conf.dfactor})")
-    tensor = resize_tensor(tensor, size_new)
-    scale = np.array(size) / np.array(size_new)[::-1]
-    return tensor, scale
-
-
-def scale_keypoints(kpts: torch.Tensor, scale: np.ndarray) -> torch.Tensor:
-    """Processed -> original pixels, ``(k + 0.5) * s - 0.5`` with hloc's exact float32 operations."""
-    kpts = kpts + 0.5
-    if np.any(scale != 1.0):
-        kpts = kpts * kpts.new_tensor(scale)
-    return kpts - 0.5
 
 
 class ImageLoader:
@@ -78,29 +30,28 @@ class ImageLoader:
 
     def __init__(self, image_dir: Path, conf: dict, cache_size: int = 32):
         self.image_dir = Path(image_dir)
-        self.conf = SimpleNamespace(**{**DEFAULT_PREPROCESSING, **conf})
+        self.conf = {**DEFAULT_PREPROCESSING, **conf}
+        if not self.conf["grayscale"]:
+            raise ValueError("preprocessing.grayscale must be True: VMatcher matches grayscale images")
         self.cache: OrderedDict[str, tuple] = OrderedDict()
-        self.cache_size = cache_size if not self.conf.cache_images else 10**9
+        self.cache_size = cache_size if not self.conf["cache_images"] else 10**9
 
-    def load(self, name: str) -> Tuple[torch.Tensor, np.ndarray]:
+    def load(self, name: str) -> tuple[torch.Tensor, np.ndarray]:
         if name in self.cache:
             self.cache.move_to_end(name)
             return self.cache[name]
-        path = self.image_dir / name
         try:
-            image = read_image(path, self.conf.grayscale)
+            prepared = load_and_preprocess(self.image_dir / name, self.conf["resize_max"],
+                                           self.conf.get("resize_force", False), self.conf["dfactor"])
         except ImageError as err:
             raise ImageError(f"image {name!r}: {err}") from None
-        try:
-            item = preprocess(image, self.conf)
-        except ImageError as err:
-            raise ImageError(f"image {name!r}: {err}") from None
+        item = (prepared.tensor, prepared.scale)
         self.cache[name] = item
         if len(self.cache) > self.cache_size:
             self.cache.popitem(last=False)
         return item
 
-    def iterate(self, pairs: List[Tuple[str, str]]) -> Iterable[tuple]:
+    def iterate(self, pairs: list[tuple[str, str]]) -> Iterable[tuple]:
         """``(image0, image1, scale0, scale1, name0, name1)`` per pair, the next pair read in a worker thread."""
         def get(pair):
             return (*self.load(pair[0]), *self.load(pair[1]))
@@ -119,55 +70,30 @@ class ImageLoader:
 # ---------------------------------------------------------------------------------------------------------------
 # models
 
-VARIANTS = {"b": "vmatcher-b", "t": "vmatcher-t", "vmatcher-b": "vmatcher-b", "vmatcher-t": "vmatcher-t",
-            "b-bi": "vmatcher-b-bi", "t-bi": "vmatcher-t-bi", "vmatcher-b-bi": "vmatcher-b-bi",
-            "vmatcher-t-bi": "vmatcher-t-bi"}
-
-DEFAULT_MODEL_CONF = {"name": "vmatcher", "weights": "B", "checkpoint": None, "opt": False,
-                      "match_threshold": None, "max_num_matches": None, "border_rm": None,
-                      "subpixel": None,  # None: what the weights record, else "reference" / "softargmax"
-                      "precision": "fp32", "device": "auto"}
-
-
-def resolve_model(conf: Dict[str, Any]) -> Tuple[str, Optional[str]]:
-    """``(model name, weights)`` for :func:`vmatcher_hloc.api.load_model` from a dense conf's ``model`` dict.
-
-    ``weights`` "B"/"T" (or "vmatcher-b", ...) picks the variant, whose file is ``checkpoint`` (None: shipped default,
-    random with a warning until trained weights ship; "official": the official download; else a path).
-    Any other ``weights`` value is itself the file ("official" or a path) for the variant ``variant`` (default B).
-    """
-    weights = conf.get("weights", "B")
-    key = str(weights).lower() if weights is not None else None
-    if key in VARIANTS:
-        return VARIANTS[key], conf.get("checkpoint")
-    variant = VARIANTS.get(str(conf.get("variant", "B")).lower())
-    if variant is None:
-        raise ValueError(f"unknown VMatcher variant {conf.get('variant')!r}; choose one of B, T, B-Bi, T-Bi")
-    return variant, (None if weights is None else str(weights))
-
-
 class VMatcherDense(torch.nn.Module):
-    """hloc's dense-matcher contract (spec §9.3/9.4): ``{"image0", "image1"}`` -> keypoints0 (refined), keypoints1,
-    scores.
+    """hloc's dense-matcher contract: ``{"image0", "image1"}`` -> keypoints0 (refined), keypoints1, scores in [0, 1].
 
     VMatcher refines its image1 and keeps its image0 on the pixel lattice (half-integer coordinates), so the network
     is called with hloc's images swapped and the outputs swapped back, exactly like hloc's LoFTR wrapper.
     Outputs are unbatched float32 tensors in the pixels of the given tensors.
     """
 
-    def __init__(self, conf: Dict[str, Any]):
+    def __init__(self, conf: dict[str, Any]):
         super().__init__()
         from ..api import load_model
 
         self.conf = {**DEFAULT_MODEL_CONF, **conf}
-        name, weights = resolve_model(self.conf)
+        unknown = sorted(set(self.conf) - set(DEFAULT_MODEL_CONF))
+        if unknown:
+            raise ValueError(f"unknown keys in the VMatcher model conf: {unknown}; known: "
+                             f"{', '.join(DEFAULT_MODEL_CONF)}")
         overrides = {}
         if self.conf.get("match_threshold") is not None:
             overrides["thr"] = float(self.conf["match_threshold"])
         if self.conf.get("border_rm") is not None:
             overrides["border_rm"] = int(self.conf["border_rm"])
-        self.matcher = load_model(name, weights, device=self.conf.get("device") or "auto",
-                                  precision=self.conf.get("precision") or "fp32",
+        self.matcher = load_model(self.conf["variant"], self.conf["weights"], device=self.conf["device"] or "auto",
+                                  precision=self.conf["precision"] or "auto",
                                   opt=bool(self.conf.get("opt")), subpixel=self.conf.get("subpixel"), **overrides)
         self.net = self.matcher.net  # registered so that .to(device) / .eval() reach the network
 
@@ -179,7 +105,7 @@ class VMatcherDense(torch.nn.Module):
         return image
 
     @torch.no_grad()
-    def forward(self, data: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         self.matcher.device = next(self.net.parameters()).device  # follows .to() on an enclosing hloc model
         image0, image1 = self._gray(data["image0"]), self._gray(data["image1"])
         pred = self.matcher.match_tensors(image1, image0)  # VMatcher image0 = hloc image1 (grid side)
@@ -193,7 +119,7 @@ class VMatcherDense(torch.nn.Module):
 
 
 #: extra dense matchers by name (tests register fakes); "pkg.module:attr" names are imported
-MATCHERS: Dict[str, Callable[[dict], Callable]] = {"vmatcher": VMatcherDense}
+MATCHERS: dict[str, Callable[[dict], Callable]] = {"vmatcher": VMatcherDense}
 
 
 def register_matcher(name: str, factory: Callable[[dict], Callable]) -> None:
@@ -201,7 +127,7 @@ def register_matcher(name: str, factory: Callable[[dict], Callable]) -> None:
     MATCHERS[name] = factory
 
 
-def build_model(model_conf: Dict[str, Any], device: torch.device):
+def build_model(model_conf: dict[str, Any], device: torch.device):
     name = model_conf["name"]
     if name in MATCHERS:
         factory = MATCHERS[name]
@@ -216,7 +142,7 @@ def build_model(model_conf: Dict[str, Any], device: torch.device):
     return model
 
 
-def resolve_dense_device(model_conf: Dict[str, Any]) -> torch.device:
+def resolve_dense_device(model_conf: dict[str, Any]) -> torch.device:
     device = model_conf.get("device") or "auto"
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -236,9 +162,9 @@ def valid_matches(kpts0: np.ndarray, kpts1: np.ndarray, scores: np.ndarray, pair
 
 
 @torch.no_grad()
-def run_dense(conf: dict, pairs: List[Tuple[str, str]], image_dir: Path, staging: Staging,
-              existing_refs: Iterable[str] = (), progress: bool = True) -> Dict[str, int]:
-    """Match ``pairs`` (hloc's ``match_dense``, spec §6) into ``staging``; returns ``{pair key: #matches}``.
+def run_dense(conf: dict, pairs: list[tuple[str, str]], image_dir: Path, staging: Staging,
+              existing_refs: Iterable[str] = (), progress: bool = True) -> dict[str, int]:
+    """Match ``pairs`` (hloc's ``match_dense``) into ``staging``; returns ``{pair key: #matches}``.
 
     A pair whose first image already has fixed keypoints is run flipped, so the refined side is always the image
     whose keypoints get quantized.
@@ -246,13 +172,11 @@ def run_dense(conf: dict, pairs: List[Tuple[str, str]], image_dir: Path, staging
     from tqdm import tqdm
 
     existing_refs = set(existing_refs)
-    counts: Dict[str, int] = {}
+    counts: dict[str, int] = {}
     if not pairs:
         return counts
     device = resolve_dense_device(conf["model"])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # random-weights warning is also logged
-        model = build_model(conf["model"], device)
+    model = build_model(conf["model"], device)
     loader = ImageLoader(image_dir, conf.get("preprocessing", {}))
     logger.info("Performing dense matching...")
     for image0, image1, scale0, scale1, name0, name1 in tqdm(loader.iterate(pairs), total=len(pairs),
@@ -265,8 +189,8 @@ def run_dense(conf: dict, pairs: List[Tuple[str, str]], image_dir: Path, staging
             pred = {**pred, "keypoints0": pred["keypoints1"], "keypoints1": pred["keypoints0"]}
         else:
             pred = model({"image0": image0, "image1": image1})
-        kpts0 = scale_keypoints(pred["keypoints0"].reshape(-1, 2), scale0).cpu().numpy()
-        kpts1 = scale_keypoints(pred["keypoints1"].reshape(-1, 2), scale1).cpu().numpy()
+        kpts0 = to_original(pred["keypoints0"].reshape(-1, 2).cpu(), scale0).numpy()
+        kpts1 = to_original(pred["keypoints1"].reshape(-1, 2).cpu(), scale1).numpy()
         scores = pred["scores"].reshape(-1).cpu().numpy()
         key = names_to_pair(name0, name1)
         kpts0, kpts1, scores = valid_matches(kpts0, kpts1, scores, key)

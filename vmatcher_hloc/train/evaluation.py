@@ -1,6 +1,9 @@
-"""Homography accuracy: corner error of an estimated homography and its AUC (HPatches protocol, spec §11)."""
+"""Homography accuracy: corner error of an estimated homography and its AUC (HPatches protocol: the mean
+distance of the image's four corners, AUC of its recall curve up to 3, 5 and 10 px)."""
 
 from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
@@ -24,7 +27,7 @@ def corner_error(H_est: np.ndarray | None, H_gt: np.ndarray, hw: tuple[int, int]
     return float(err) if np.isfinite(err) else float("inf")
 
 
-def pose_auc(errors, thresholds=(3, 5, 10)) -> list[float]:
+def pose_auc(errors: Iterable[float], thresholds: Sequence[float] = (3, 5, 10)) -> list[float]:
     """Area under the recall-error curve up to each threshold, normalised (reference ``error_auc``)."""
     errors = np.sort(np.asarray(list(errors), np.float64))
     recall = (np.arange(len(errors)) + 1) / max(len(errors), 1)

@@ -1,6 +1,7 @@
 """Training forward pass composed from the model's stages (``VMatcher.encode``, coarse similarity and
 selection, ``fine_windows``, fine similarities), with the reference's training-time coarse sampling:
-predicted matches topped up with random ground-truth matches (spec §12), so the fine stages always train.
+predicted matches topped up with random ground-truth matches, as the reference trains, so the fine stages
+always train.
 """
 
 from __future__ import annotations
@@ -10,8 +11,8 @@ import torch
 from .supervision import coarse_supervision, fine_supervision
 
 
-def masked_similarity(net, feat0: torch.Tensor, feat1: torch.Tensor, mask0: torch.Tensor | None,
-                      mask1: torch.Tensor | None) -> torch.Tensor:
+def masked_similarity(net: torch.nn.Module, feat0: torch.Tensor, feat1: torch.Tensor,
+                      mask0: torch.Tensor | None, mask1: torch.Tensor | None) -> torch.Tensor:
     """Coarse dual-softmax; padded cells (``mask*`` False) get logits -1e9 as in the reference."""
     cm = net.coarse_matching
     if mask0 is None:
@@ -38,8 +39,8 @@ def valid_region(mask: torch.Tensor | None, name: str) -> tuple[int, int] | None
     return int(rows[0]), int(cols[0])
 
 
-def sample_fine_training_matches(pred: dict, spv: dict, n_pairs: int, num_cells: int,
-                                 train_coarse_percent: float = 0.3,
+def sample_fine_training_matches(pred: dict[str, torch.Tensor], spv: dict[str, torch.Tensor], n_pairs: int,
+                                 num_cells: int, train_coarse_percent: float = 0.3,
                                  pad_num_gt_min: int = 200) -> dict[str, torch.Tensor]:
     """Up to ``train_coarse_percent * max(L, S)`` per pair of predicted matches, padded with random
     ground-truth matches (at least ``pad_num_gt_min``; their ``mconf`` is 0), as the reference."""
@@ -61,7 +62,7 @@ def sample_fine_training_matches(pred: dict, spv: dict, n_pairs: int, num_cells:
             "mconf": torch.cat([pred["mconf"][pred_idx], torch.zeros(len(gt_idx), device=device)])}
 
 
-def training_forward(net, batch: dict, train_coarse_percent: float | None = None,
+def training_forward(net: torch.nn.Module, batch: dict, train_coarse_percent: float | None = None,
                      pad_num_gt_min: int | None = None) -> tuple[dict, dict, dict]:
     """-> (out with ``conf_matrix``, ``conf_matrix_f``, ``sim_matrix_ff``, ``sim_matrix_f`` and the fine ids; coarse
     supervision; fine supervision)."""
@@ -92,13 +93,11 @@ def _float(x):
     return x
 
 
-def convs_in_fp32(net) -> None:
+def convs_in_fp32(net: torch.nn.Module) -> None:
     """Run the convolutional parts (backbone, fine preprocess) outside autocast.
 
-    An option for CPUs where oneDNN's bf16 convolution backward is slow. It is not on this project's
-    machine (torch 2.13, AMX, channels_last): bf16 conv forward + backward ran 3-5x faster than fp32 and a
-    whole VMatcher-T training micro-step 1.4x faster (3.1 -> 2.2 s), so the shipped config leaves convs under
-    autocast. Idempotent.
+    An option for CPUs where oneDNN's bf16 convolution backward is slow. On AMX CPUs bf16 convolutions
+    train faster than fp32 ones, so the shipped config leaves them under autocast. Idempotent.
     """
     for module in (net.backbone, net.fine_preprocess):
         if getattr(module, "_convs_fp32", False):

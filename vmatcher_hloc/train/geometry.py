@@ -1,7 +1,8 @@
 """Point warping for supervision: by homography (with validity masks) or by depth + intrinsics + pose.
 
-Coordinates are (x, y) in the model's keypoint convention (spec §5.9, §5.11): the same numbers the matcher
-outputs, warped as they are. This keeps trained weights interchangeable with the official ones.
+Coordinates are (x, y) in the reference's keypoint convention (coarse points at 8 x cell index, fine points
+relative to them; see :mod:`.supervision`): the same numbers the matcher outputs, warped as they are. This
+keeps trained weights interchangeable with the official ones.
 """
 
 from __future__ import annotations

@@ -65,7 +65,7 @@ def stage2_expectation(sim_matrix_ff: torch.Tensor, m_ids: torch.Tensor, i_ids: 
 
     ``sim_matrix_ff`` (M, W*W, (W+2)^2) is indexed as a (W+2) x (W+2) grid with the *central-crop*
     indices (di, dj) directly, i.e. without the +1 offset, and index -1 wraps to the last row/column:
-    the inference quirk of spec §5.11 step 4, which the loss shares.
+    the reference's stage-2 indexing at inference, which its loss shares.
     """
     grid = sim_matrix_ff.reshape(-1, window * window, window + 2, window + 2)[m_ids, i_ids]
     return window_softargmax(grid, di, dj, temperature)

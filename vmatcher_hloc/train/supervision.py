@@ -1,6 +1,6 @@
 """Ground truth for the coarse and the two fine stages, in the conventions of the reference (ELoFTR).
 
-Conventions (spec §5.9-5.11), replicated on purpose so that weights trained here stay interchangeable
+The reference's conventions, replicated on purpose so that weights trained here stay interchangeable
 with the official ones:
 - coarse point of cell c = 8 * (col, row) (the cell's top-left pixel index), times ``scale``;
 - fine point of pixel q (0..63, row-major) in the 8x8 window of cell c = 8 * cell + (q % 8, q // 8) - 3.5;
@@ -17,7 +17,7 @@ the pixels of the geometry (original image), and ``mask0``/``mask1`` (N, h_c, w_
 from __future__ import annotations
 
 import functools
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 

@@ -4,6 +4,11 @@ resume, periodic homography validation, CSV/JSON logs.
 Checkpoints are Lightning-like: ``state_dict`` holds the official keys with the ``matcher.`` prefix (the
 reference loader accepts the file as is); ``optimizer_states``, ``global_step`` and a ``vmatcher_hloc``
 dict (config, sample counter, wall time, RNG states) make the run resumable.
+
+Relative paths in a config (``run_dir``, ``data.sources``, ``data.megadepth``) are resolved against the
+parent of the config file's folder (the repository root for ``configs/*.yaml``), or against the current
+directory when there is no config file. ``vmatcher-hloc train --data DIR --run-dir DIR`` sets them from the
+command line (:func:`use_photo_folders`).
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import os
 import signal
 import time
 import typing
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -44,24 +50,32 @@ class TrainConfigError(VMatcherError):
 @dataclass
 class DataConfig:
     kind: str = "homography"
-    sources: list = field(default_factory=lambda: ["../shared/data", "skimage:all"])
-    holdout: list = field(default_factory=list)  # substrings of source names kept for validation only
-    exclude: list = field(default_factory=list)  # substrings of source names never used
+    # photo folders or files (relative paths: see the module docstring) and ``skimage:<name>`` / ``skimage:all``
+    sources: list[str] = field(default_factory=lambda: ["data", "skimage:all"])
+    holdout: list[str] = field(default_factory=list)  # substrings of source names kept for validation only
+    exclude: list[str] = field(default_factory=list)  # substrings of source names never used
     max_side: int = 1024
-    homography: dict = field(default_factory=dict)  # HomographyConfig fields
-    val_homography: dict = field(default_factory=dict)  # overrides for validation pairs
+    homography: dict[str, Any] = field(default_factory=dict)  # HomographyConfig fields
+    val_homography: dict[str, Any] = field(default_factory=dict)  # overrides for validation pairs
     val_pairs: int = 64
     val_seed: int = 12345
     epoch_length: int = 100000
     # kind 'megadepth': {root: DIR, npz: [scene.npz or a folder of them], min_overlap_score, img_resize,
     # depth_pad}; validation still uses homographies of the held-out ``sources`` (if any)
-    megadepth: dict = field(default_factory=dict)
+    megadepth: dict[str, Any] = field(default_factory=dict)
+
+
+def use_photo_folders(data: DataConfig, folders: Sequence[str | os.PathLike]) -> None:
+    """Replace the folders and files of ``data.sources`` by ``folders`` (made absolute against the current
+    directory); the ``skimage:`` entries stay. What ``--data DIR`` does."""
+    data.sources = [str(Path(f).resolve()) for f in folders] + [str(s) for s in data.sources
+                                                                if str(s).startswith("skimage:")]
 
 
 class RandomPairs(torch.utils.data.Dataset):
     """Sample ``i`` of an epoch = a seeded random pair of ``base`` (with replacement), for resumable runs."""
 
-    def __init__(self, base, length: int, seed: int):
+    def __init__(self, base: torch.utils.data.Dataset, length: int, seed: int):
         self.base, self.length, self.seed, self.epoch = base, length, seed, 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -74,7 +88,7 @@ class RandomPairs(torch.utils.data.Dataset):
         return self.base[int(np.random.default_rng([self.seed, self.epoch, idx]).integers(len(self.base)))]
 
 
-def megadepth_dataset(md: dict, base: Path):
+def megadepth_dataset(md: dict[str, Any], base: Path) -> torch.utils.data.ConcatDataset:
     """ConcatDataset of MegaDepth scenes from ``md`` (see ``DataConfig.megadepth``)."""
     from .datasets import MegaDepthDataset
 
@@ -97,7 +111,7 @@ def megadepth_dataset(md: dict, base: Path):
 class OptimConfig:
     lr: float = 4e-4
     weight_decay: float = 0.1
-    betas: tuple = (0.9, 0.999)
+    betas: tuple[float, float] = (0.9, 0.999)
     eps: float = 1e-8
     warmup_steps: int = 200
     warmup_ratio: float = 0.1
@@ -111,7 +125,7 @@ class OptimConfig:
 @dataclass
 class TrainConfig:
     model: str = "vmatcher-t"
-    model_overrides: dict = field(default_factory=dict)
+    model_overrides: dict[str, Any] = field(default_factory=dict)
     run_dir: str = "runs/train"
     seed: int = 66
     threads: int = 2
@@ -121,10 +135,10 @@ class TrainConfig:
     convs_fp32: bool = False  # under bf16 autocast on CPU: convs in fp32 (for CPUs with a slow bf16 conv backward)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
-    loss: dict = field(default_factory=dict)  # LossConfig fields
+    loss: dict[str, Any] = field(default_factory=dict)  # LossConfig fields
     # top-level modules kept fixed (no gradient, eval-mode batch norm), e.g. [backbone, vim_layers, norm_i, norm_f]
     # to fine-tune only fine_preprocess; empty trains everything (reference)
-    freeze: list = field(default_factory=list)
+    freeze: list[str] = field(default_factory=list)
     checkpoint_minutes: float = 10.0
     val_every_steps: int = 250
     val_every_minutes: float = 0.0  # also validate when this much time passed (0 = off)
@@ -228,7 +242,7 @@ def _to_device(batch: dict, device: str) -> dict:
 
 
 @torch.no_grad()
-def validate(net, dataset: HomographyDataset, cfg: TrainConfig, method: str = "poselib") -> dict[str, Any]:
+def validate(net: torch.nn.Module, dataset: HomographyDataset, cfg: TrainConfig, method: str = "poselib") -> dict[str, Any]:
     """Corner-error AUC@3/5/10 px of RANSAC homographies from the model's matches on fixed pairs."""
     modes = {m: m.training for m in net.modules()}  # restored one by one: frozen modules stay in eval mode
     net.eval()
@@ -250,7 +264,7 @@ def validate(net, dataset: HomographyDataset, cfg: TrainConfig, method: str = "p
 
 
 class Trainer:
-    def __init__(self, cfg: TrainConfig, config_path: str | None = None):
+    def __init__(self, cfg: TrainConfig, config_path: str | os.PathLike | None = None):
         try:
             cfg.precision = resolve_precision(cfg.precision, torch.device(cfg.device))
         except ValueError as e:
@@ -293,7 +307,7 @@ class Trainer:
         self.step, self.samples, self.wall, self.best = 0, 0, 0.0, -1.0
         self._stop = False
 
-    def _freeze(self, names: list) -> None:
+    def _freeze(self, names: list[str]) -> None:
         """Keep the named top-level modules fixed: no gradients (AdamW then skips them) and eval mode, so
         their batch norms use, and keep, the running statistics."""
         children = dict(self.net.named_children())

@@ -71,15 +71,38 @@ def list_h5_names(path: Path) -> list[str]:
     return sorted(names)
 
 
-def list_feature_names(path: Path) -> list[str]:
-    """Names of the images that have a ``keypoints`` dataset in a features file."""
+def names_with_dataset(path: Path, key: str) -> list[str]:
+    """Names of the groups (images) that hold a dataset called ``key``, sorted."""
     names = []
     with h5py.File(str(path), "r", libver="latest") as fd:
         def visit(name, obj):
-            if isinstance(obj, h5py.Dataset) and name.rsplit("/", 1)[-1] == "keypoints":
+            if isinstance(obj, h5py.Dataset) and name.rsplit("/", 1)[-1] == key:
                 names.append(obj.parent.name.strip("/"))
         fd.visititems(visit)
     return sorted(set(names))
+
+
+def list_feature_names(path: Path) -> list[str]:
+    """Names of the images that have a ``keypoints`` dataset in a features file."""
+    return names_with_dataset(path, "keypoints")
+
+
+def read_named_datasets(paths: list[Path], names: list[str], key: str) -> np.ndarray:
+    """Stack dataset ``key`` of each name in ``names`` from the first file of ``paths`` that has it (a later
+    file wins, as in hloc); a ``KeyError`` names the images that have none."""
+    owner = {}
+    for path in paths:
+        for name in names_with_dataset(path, key):
+            owner[name] = path
+    missing = [n for n in names if n not in owner]
+    if missing:
+        raise KeyError(f"no {key} for {len(missing)} images, e.g. {', '.join(missing[:5])}")
+    handles = {p: h5py.File(str(p), "r", libver="latest") for p in set(owner.values())}
+    try:
+        return np.stack([handles[owner[n]][n][key][()] for n in names])
+    finally:
+        for h in handles.values():
+            h.close()
 
 
 def get_keypoints(path: Path, name: str, return_uncertainty: bool = False):
@@ -303,17 +326,6 @@ def _iter_pairs(fd: h5py.File):
         for grp in top.values():
             if isinstance(grp, h5py.Group) and "scores" in grp:
                 yield grp.name.strip("/"), bool(grp.attrs.get("flipped", False))
-
-
-def walk_h5(path: Path) -> dict[str, tuple]:
-    """``{dataset path: (dtype, shape)}`` of every dataset (for layout checks and tests)."""
-    out = {}
-    with h5py.File(str(path), "r") as fd:
-        def visit(name, obj):
-            if isinstance(obj, h5py.Dataset):
-                out[name] = (obj.dtype, obj.shape)
-        fd.visititems(visit)
-    return out
 
 
 def check_name(name: str) -> Optional[str]:

@@ -1,0 +1,202 @@
+"""Structure from motion from hloc-layout features and matches (hloc's ``reconstruction.py``, spec §12).
+
+``main(sfm_dir, image_dir, pairs, features, matches, ...)`` builds ``sfm_dir/database.db``, imports images,
+keypoints and matches, verifies the matches with RANSAC and runs one of COLMAP 4's mappers:
+
+* ``"incremental"``: ``pycolmap.incremental_mapping`` (hloc's only mapper; options ``IncrementalPipelineOptions``);
+* ``"global"``: ``pycolmap.global_mapping`` (GLOMAP, merged into COLMAP 4; options ``GlobalPipelineOptions``);
+* ``"hierarchical"``: ``pycolmap.hierarchical_mapping`` (clusters mapped incrementally and merged; options
+  ``HierarchicalPipelineOptions``).
+
+The largest model (most registered images) is moved to ``sfm_dir`` (``cameras.bin``, ``images.bin``,
+``points3D.bin``, ``rigs.bin``, ``frames.bin``); the others stay in ``sfm_dir/models/<index>``.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import shutil
+from pathlib import Path
+from typing import Any, Mapping, Optional, Sequence, Union
+
+import pycolmap
+from tqdm import tqdm
+
+from .database import (OptionsError, OutputCapture, check_pairs, create_empty_db,
+                       estimation_and_geometric_verification, get_image_ids, import_features, import_images,
+                       import_matches, make_options, parse_option_args, read_pairs, to_camera_mode, unique_pairs,
+                       write_colmap_pairs)
+from .summary import summarize
+
+logger = logging.getLogger(__name__)
+
+MAPPERS: dict[str, tuple[str, str]] = {
+    "incremental": ("incremental_mapping", "IncrementalPipelineOptions"),
+    "global": ("global_mapping", "GlobalPipelineOptions"),
+    "hierarchical": ("hierarchical_mapping", "HierarchicalPipelineOptions"),
+}
+"""Mapper name -> (pycolmap function, pycolmap options class)."""
+
+MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin", "frames.bin", "rigs.bin")
+
+
+def _check_exists(**paths: Path) -> None:
+    for what, path in paths.items():
+        if not Path(path).exists():
+            raise FileNotFoundError(f"{what} not found: {path}")
+
+
+def mapper_options_for(mapper: str, options: Union[None, Mapping[str, Any], Any] = None) -> Any:
+    """The pycolmap pipeline options object of ``mapper``, with hloc's ``num_threads`` default, then ``options``.
+
+    For ``"hierarchical"``, keys of ``IncrementalPipelineOptions`` that the hierarchical options lack are routed
+    to its ``incremental_options``, so one ``mapper_options`` dict (e.g. hloc's
+    ``dict(ba_refine_focal_length=False)``) works with every mapper where it makes sense.
+    """
+    if mapper not in MAPPERS:
+        raise OptionsError(f"unknown mapper {mapper!r}; choose from {', '.join(MAPPERS)}")
+    cls = getattr(pycolmap, MAPPERS[mapper][1])
+    if isinstance(options, cls):
+        return options
+    options = dict(options or {})
+    defaults = {"num_threads": min(multiprocessing.cpu_count(), 16)}
+    if mapper == "hierarchical":
+        top = set(cls().todict())
+        nested = {k: options.pop(k) for k in list(options) if k not in top
+                  and hasattr(pycolmap.IncrementalPipelineOptions(), k)}
+        if nested:
+            options["incremental_options"] = {**dict(options.get("incremental_options") or {}), **nested}
+    return make_options(cls, {**defaults, **options}, f"{mapper} mapper")
+
+
+def incremental_mapping(database_path: Path, image_dir: Path, sfm_path: Path,
+                        options: Union[None, Mapping[str, Any], Any] = None) -> dict[int, "pycolmap.Reconstruction"]:
+    """``pycolmap.incremental_mapping`` with a tqdm bar per model (hloc's wrapper)."""
+    options = mapper_options_for("incremental", options)
+    with pycolmap.Database.open(database_path) as db:
+        num_images = db.num_images()
+    bars: list[tqdm] = []
+
+    def restart_progress_bar() -> None:
+        if bars:
+            bars[-1].close()
+        bars.append(tqdm(total=num_images, desc=f"Reconstruction {len(bars)}", unit="images",
+                         postfix="registered"))
+        bars[-1].update(2)
+
+    try:
+        return pycolmap.incremental_mapping(database_path, image_dir, sfm_path, options=options,
+                                            initial_image_pair_callback=restart_progress_bar,
+                                            next_image_callback=lambda: bars[-1].update(1) if bars else None)
+    finally:
+        if bars:
+            bars[-1].close()
+
+
+def run_mapper(database_path: Path, image_dir: Path, models_path: Path, mapper: str = "incremental",
+               options: Union[None, Mapping[str, Any], Any] = None,
+               verbose: bool = False) -> dict[int, "pycolmap.Reconstruction"]:
+    """Run one of COLMAP's mappers on a verified database; returns ``{index: Reconstruction}`` (maybe empty)."""
+    opts = mapper_options_for(mapper, options)
+    models_path = Path(models_path)
+    models_path.mkdir(parents=True, exist_ok=True)
+    for old in models_path.iterdir():
+        if old.is_dir() and old.name.isdigit():
+            shutil.rmtree(old)
+    logger.info("Running 3D reconstruction with the %s mapper...", mapper)
+    with OutputCapture(verbose):
+        if mapper == "incremental":
+            models = incremental_mapping(database_path, image_dir, models_path, opts)
+        else:
+            models = getattr(pycolmap, MAPPERS[mapper][0])(database_path, image_dir, models_path, options=opts)
+    return dict(models)
+
+
+def run_reconstruction(sfm_dir: Path, database_path: Path, image_dir: Path, verbose: bool = False,
+                       options: Union[None, Mapping[str, Any], Any] = None,
+                       mapper: str = "incremental") -> Optional["pycolmap.Reconstruction"]:
+    """Map, then move the largest model to ``sfm_dir`` (hloc); None, with an error log, when no model came out."""
+    sfm_dir = Path(sfm_dir)
+    models_path = sfm_dir / "models"
+    stale = [sfm_dir / name for name in MODEL_FILES if (sfm_dir / name).exists()]
+    if stale:
+        logger.warning("Removing the model files of an earlier run from %s.", sfm_dir)
+        for path in stale:
+            path.unlink()
+    reconstructions = run_mapper(database_path, image_dir, models_path, mapper, options, verbose)
+    if len(reconstructions) == 0:
+        logger.error("Could not reconstruct any model!")
+        return None
+    logger.info("Reconstructed %d model(s).", len(reconstructions))
+    largest_index = max(reconstructions, key=lambda i: (reconstructions[i].num_reg_images(), -i))
+    largest = reconstructions[largest_index]
+    if largest.num_reg_images() == 0:
+        logger.error("Could not reconstruct any model! (no registered images)")
+        return None
+    logger.info("Largest model is #%d with %d images.", largest_index, largest.num_reg_images())
+    source = models_path / str(largest_index)
+    if not source.is_dir():
+        source.mkdir(parents=True)
+        largest.write(source)
+    for path in source.iterdir():
+        if path.is_file():
+            shutil.move(str(path), str(sfm_dir / path.name))
+    missing = [name for name in MODEL_FILES if not (sfm_dir / name).exists()]
+    if missing:
+        largest.write(sfm_dir)
+    return largest
+
+
+def main(sfm_dir: Path, image_dir: Path, pairs: Path, features: Path, matches: Path,
+         camera_mode: Union[str, "pycolmap.CameraMode"] = pycolmap.CameraMode.AUTO, verbose: bool = False,
+         skip_geometric_verification: bool = False, min_match_score: Optional[float] = None,
+         image_list: Optional[Sequence[str]] = None, image_options: Optional[Mapping[str, Any]] = None,
+         mapper_options: Optional[Mapping[str, Any]] = None,
+         mapper: str = "incremental") -> Optional["pycolmap.Reconstruction"]:
+    """hloc's ``reconstruction.main``: database, import, verification, mapping; returns the largest model or None.
+
+    ``image_options`` go to ``pycolmap.ImageReaderOptions`` (``camera_model``, ``camera_params``, ...),
+    ``mapper_options`` to the options class of ``mapper`` (see :data:`MAPPERS`).
+    """
+    sfm_dir, image_dir = Path(sfm_dir), Path(image_dir)
+    pairs, features, matches = Path(pairs), Path(features), Path(matches)
+    _check_exists(features=features, pairs=pairs, matches=matches, image_dir=image_dir)
+    mapper_options_for(mapper, mapper_options)  # fail on bad options before any work
+    if skip_geometric_verification and mapper == "global":
+        raise OptionsError("the global mapper needs the relative poses estimated by geometric verification; "
+                           "skip_geometric_verification works with the incremental and hierarchical mappers only")
+
+    sfm_dir.mkdir(parents=True, exist_ok=True)
+    database = sfm_dir / "database.db"
+    logger.info("Writing COLMAP logs to %s", sfm_dir / "colmap.LOG.*")
+    pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(sfm_dir / "colmap.LOG."))
+
+    create_empty_db(database)
+    import_images(image_dir, database, to_camera_mode(camera_mode), image_list, image_options)
+    image_ids = get_image_ids(database)
+    where = "the image list" if image_list else f"the image folder {image_dir}"
+    check_pairs(unique_pairs(read_pairs(pairs)), image_ids, features, pairs, where=where)
+    with pycolmap.Database.open(database) as db:
+        import_features(image_ids, db, features)
+        written = import_matches(image_ids, db, pairs, matches, min_match_score, skip_geometric_verification)
+    if not skip_geometric_verification and written:
+        colmap_pairs = write_colmap_pairs(written, sfm_dir / "pairs-colmap.txt")
+        try:
+            estimation_and_geometric_verification(database, colmap_pairs, verbose)
+        finally:
+            colmap_pairs.unlink()
+    reconstruction = run_reconstruction(sfm_dir, database, image_dir, verbose, mapper_options, mapper)
+    if reconstruction is not None:
+        logger.info("Reconstruction statistics:\n%s\n\tnum_input_images = %d", reconstruction.summary(),
+                    len(image_ids))
+        stats = summarize(reconstruction, num_input_images=len(image_ids))
+        logger.info("Registered %d/%d images, %d points, mean track length %.2f, mean reprojection error %.3f px.",
+                    stats["num_reg_images"], len(image_ids), stats["num_points3D"], stats["mean_track_length"],
+                    stats["mean_reprojection_error"])
+    return reconstruction
+
+
+__all__ = ["main", "run_reconstruction", "run_mapper", "incremental_mapping", "mapper_options_for", "MAPPERS",
+           "MODEL_FILES", "create_empty_db", "import_images", "get_image_ids", "import_features", "import_matches",
+           "estimation_and_geometric_verification", "OutputCapture", "parse_option_args"]
