@@ -24,7 +24,7 @@ from scipy.spatial import KDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from vmatcher_hloc.matching.merge import merge_in_memory  # noqa: E402
+from vmatcher_hloc.matching import merge  # noqa: E402
 
 # ---------------------------------------------------------------------------------------------------------------
 # The plain reference: a line-by-line transcription of hloc 1.5 ``match_dense.py`` (``to_cpts``,
@@ -156,6 +156,21 @@ def ref_merge(conf, pairs, raw, required, fixed=None, seeds=None, max_kps=None):
 
 
 # ---------------------------------------------------------------------------------------------------------------
+# The package's merging, as ``match_and_assign`` runs it, on the same in-memory raw matches
+
+
+def vectorised_merge(conf, pairs, raw, required, max_kps=None):
+    """``merge.aggregate`` in hloc's pair order, then (``max_kps``) re-assignment to the final keypoints."""
+    order = merge.sort_pairs(list(pairs))
+    features, matches = merge.aggregate(order, lambda a, b: raw[(a, b)], set(required), {}, conf["max_error"],
+                                        conf["cell_size"], max_kps)
+    if max_kps is not None:
+        refs = {name: merge.FixedKeypoints(kps) for name, (kps, _) in features.items()}
+        matches = {p: merge.assign_matches(*raw[p], refs[p[0]], refs[p[1]], conf["max_error"]) for p in order}
+    return features, matches
+
+
+# ---------------------------------------------------------------------------------------------------------------
 
 
 def scene(n_pairs: int, n_matches: int, window: int = 5, size: tuple[int, int] = (1184, 888),
@@ -193,7 +208,7 @@ def main() -> None:
         ref = ref_merge(conf, pairs, raw, required, max_kps=args.max_kps)
         times["reference"].append(time.perf_counter() - t)
         t = time.perf_counter()
-        ours = merge_in_memory(conf, pairs, raw, required, max_kps=args.max_kps)
+        ours = vectorised_merge(conf, pairs, raw, required, max_kps=args.max_kps)
         times["vectorised"].append(time.perf_counter() - t)
     same = all(np.array_equal(ours[0][n][0], ref[0][n][0]) and np.array_equal(ours[0][n][1], ref[0][n][1])
                for n in ref[0]) and all(np.array_equal(ours[1][p][0], ref[1][p][0]) for p in ref[1])

@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_matchers import WEIGHTS_HELP, load_vmatcher  # noqa: E402
-from vmatcher_hloc.model import mamba  # noqa: E402
+from vmatcher_hloc.model import kernels, mamba  # noqa: E402
 from vmatcher_hloc.model.blocks import Block  # noqa: E402
 
 STAGES = ("backbone", "mamba_v", "mamba_v_s", "selective_scan", "mlp", "self", "cross", "coarse_matching",
@@ -135,10 +135,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--thr", type=float, default=None, help="coarse threshold (default: all mutual NNs)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--kernels", default="auto", choices=kernels.MODES,
+                        help="compiled backends where they apply (auto) or PyTorch only (torch)")
     parser.add_argument("--data", type=Path, default=DATA,
                         help="photo folder with freiburg/ (default: data/ in the repository root)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    kernels.set_mode(args.kernels)
     thr = args.thr if args.thr is not None else (-1e4 if args.opt else 0.0)
     torch.manual_seed(0)  # the same random weights in every run
     matcher = load_vmatcher(args.variant, args.weights, device="cpu", precision=args.precision, opt=args.opt,
@@ -151,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     mode = "Opt" if args.opt else "full"
     print(f"VMatcher-{matcher.variant} {mode} {args.precision}, {torch.get_num_threads()} threads, ms per pair "
           f"(selective_scan is part of mamba_v/mamba_v_s; weights: {matcher.weights}; thr {thr}; "
-          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}; load average {os.getloadavg()[0]:.1f})")
+          f"kernels {kernels.mode()}; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}; load average {os.getloadavg()[0]:.1f})")
     print("| size | matches | " + " | ".join(columns) + " |")
     print("|" + "---|" * (len(columns) + 2))
     for size, r in rows:

@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
+from itertools import chain
 from pathlib import Path
 
-from vmatcher_hloc.config import allocate_layers
-
+import numpy as np
 import pytest
+
+from vmatcher_hloc.config import allocate_layers
+from vmatcher_hloc.matching import merge
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
@@ -15,11 +19,34 @@ SHARED = Path(os.environ.get("VMATCHER_SHARED", ROOT.parent / "shared"))
 
 
 def shared_path(*parts: str) -> Path:
-    """A path inside ../shared, skipping the test when it is absent (fresh clones have no ../shared)."""
+    """A path inside the shared data folder, skipping the test when it is absent (fresh clones have none)."""
     path = SHARED.joinpath(*parts)
     if not path.exists():
-        pytest.skip(f"needs {path} (../shared is not present)")
+        pytest.skip(f"needs {path} (the shared data folder is not present)")
     return path
+
+
+def merge_in_memory(conf: dict, pairs: Sequence[tuple[str, str]], raw: dict, required: set[str],
+                    fixed: dict[str, np.ndarray] | None = None, seeds: dict | None = None,
+                    max_kps: int | None = None) -> tuple[dict, dict]:
+    """The whole merging stage of ``match_and_assign`` on in-memory raw matches ``raw[(n0, n1)] = (kpts0, kpts1,
+    scores)``: aggregation in hloc's order, then, with ``max_kps``, re-assignment to the final keypoints.
+
+    Returns ``({name: (keypoints, score)}, {pair: (matches0, matching_scores0)})``.
+    """
+    fixed = dict(fixed or {})
+    required = set(required) - set(fixed)
+    order = merge.sort_pairs(list(pairs))
+    features, matches = merge.aggregate(order, lambda a, b: raw[(a, b)], required, fixed, conf["max_error"],
+                                        conf["cell_size"], max_kps, seeds)
+    if max_kps is not None:
+        refs = {name: merge.FixedKeypoints(kps)
+                for name, kps in chain(fixed.items(), ((n, f[0]) for n, f in features.items()))}
+        empty = merge.FixedKeypoints(np.zeros((0, 2), np.float32))
+        matches = {(a, b): merge.assign_matches(*raw[(a, b)], refs.get(a, empty), refs.get(b, empty),
+                                                conf["max_error"])
+                   for a, b in order}
+    return features, matches
 
 
 def walk_h5(path) -> dict[str, tuple]:

@@ -1,4 +1,4 @@
-"""Checkpoint reading, variant detection, strict loading with clear errors, and writing (spec §4, §7, App. A)."""
+"""Checkpoint reading, variant detection, strict loading with clear errors, and writing."""
 
 from __future__ import annotations
 
@@ -17,13 +17,9 @@ from vmatcher_hloc.checkpoint import (count_parameters, detect_variant, inspect_
                                       read_checkpoint, read_state_dict, save_state_dict)
 from vmatcher_hloc.errors import CheckpointError
 
-from tests.helpers import official_layout
+from tests.helpers import official_layout, shared_path
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-PARITY = SHARED / "fixtures" / "parity"
-SPEC = SHARED / "docs" / "VMATCHER_SPEC.md"
-
-# spec §4: entries and parameters of each variant
+# state_dict entries and learned parameters of each variant (the official checkpoints')
 COUNTS = {"vmatcher-b": (24, False, 224, 9_545_472), "vmatcher-t": (14, False, 166, 6_876_416),
           "vmatcher-b-bi": (24, True, 294, 9_658_112), "vmatcher-t-bi": (14, True, 208, 6_944_000)}
 
@@ -74,9 +70,8 @@ def test_layout_counts_match_spec(variant):
 
 
 def test_layout_equals_appendix_a():
-    if not SPEC.exists():
-        pytest.skip("../shared absent")
-    text = SPEC.read_text()
+    """The reference key/shape table (an appendix of the specification in the shared data folder)."""
+    text = shared_path("docs", "VMATCHER_SPEC.md").read_text()
     rows = re.findall(r"^(\S+) \(([\d, ]*)\) (?:float32|int64)$", text[text.index("## Appendix A"):], re.M)
     appendix = {k: tuple(int(x) for x in s.replace(" ", "").split(",") if x) for k, s in rows}
     assert len(appendix) == 224
@@ -312,8 +307,8 @@ def test_save_state_dict_official_format(tmp_path):
                          "variant": "vmatcher-t"}
     assert not list(path.parent.glob("*.tmp"))
 
-    keep = save_state_dict(net.state_dict(), tmp_path / "fp32.pt")  # dtype None keeps float32 (lossless)
-    assert all(torch.equal(read_state_dict(keep)[k], v) for k, v in net.state_dict().items())
+    keep = read_state_dict(save_state_dict(net.state_dict(), tmp_path / "fp32.pt"))  # dtype None: float32
+    assert all(torch.equal(keep[k], v) for k, v in net.state_dict().items())
 
 
 def test_save_refuses_bad_input(tmp_path):
@@ -333,9 +328,7 @@ FIXTURES = {"T": ("vmatcher-t", 166), "TBi": ("vmatcher-t-bi", 208), "B": ("vmat
 
 @pytest.mark.parametrize("tag", list(FIXTURES))
 def test_parity_fixture_layout(tag):
-    path = PARITY / f"vmatcher_{tag}_random.ckpt"
-    if not path.exists():
-        pytest.skip("../shared absent")
+    path = shared_path("fixtures", "parity", f"vmatcher_{tag}_random.ckpt")
     variant, entries = FIXTURES[tag]
     ckpt = read_checkpoint(path)
     assert ckpt.kind == "lightning" and ckpt.top_level == ["state_dict"]
@@ -356,9 +349,7 @@ def _vmatcher():
 
 @pytest.mark.parametrize("tag", list(FIXTURES))
 def test_parity_fixture_loads_strict_into_vmatcher(tag):
-    path = PARITY / f"vmatcher_{tag}_random.ckpt"
-    if not path.exists():
-        pytest.skip("../shared absent")
+    path = shared_path("fixtures", "parity", f"vmatcher_{tag}_random.ckpt")
     VMatcher, get_config = _vmatcher()
     state = read_state_dict(path)
     net = VMatcher(get_config(detect_variant(state)))
@@ -369,9 +360,7 @@ def test_parity_fixture_loads_strict_into_vmatcher(tag):
 
 
 def test_wrong_variant_into_vmatcher_lists_keys():
-    path = PARITY / "vmatcher_B_random.ckpt"
-    if not path.exists():
-        pytest.skip("../shared absent")
+    path = shared_path("fixtures", "parity", "vmatcher_B_random.ckpt")
     VMatcher, get_config = _vmatcher()
     with pytest.raises(CheckpointError) as err:
         load_weights(VMatcher(get_config("vmatcher-t")), read_state_dict(path), str(path))

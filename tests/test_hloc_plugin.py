@@ -1,8 +1,7 @@
-"""Registration in hloc (spec §9.1, §9.2, §9.5) against a minimal stand-in hloc package built here.
+"""Registration in hloc (module, ``BaseModel`` subclass, confs) against a minimal stand-in hloc package built here.
 
 The stand-in reproduces hloc 1.5's ``utils/base_model.py`` (``BaseModel``, ``dynamic_load``) and
-``matchers/__init__.py`` as the spec describes them (hloc is not on PyPI). The real hloc was checked separately
-(see the matching report).
+``matchers/__init__.py`` (hloc is not on PyPI, so the real package is not a test dependency).
 """
 
 import importlib
@@ -121,7 +120,7 @@ def test_import_after_hloc_registers_and_adds_confs(hloc):
 
 
 def test_standin_reproduces_hlocs_failure_modes(hloc):
-    """The spec's table: a foreign __module__ or an alias trips dynamic_load's assert (what register avoids)."""
+    """hloc's rules: a foreign __module__ or an alias trips dynamic_load's assert (what register avoids)."""
     import hloc.matchers
     from hloc.utils.base_model import BaseModel, dynamic_load
 

@@ -1,4 +1,4 @@
-"""hloc preprocessing (spec §5), confs (§2), the VMatcher adapter (§9.3/9.4), end to end with the real model."""
+"""hloc preprocessing, the dense confs, the VMatcher adapter for hloc, end to end with the real model."""
 
 
 import cv2

@@ -1,6 +1,6 @@
 """A fast, deterministic stand-in for the dense matcher, and small image scenes (shared by the matching tests).
 
-``FakeDense`` follows the hloc dense-matcher contract (spec §9.3): ``{"image0", "image1"}`` (1, 1, H, W) ->
+``FakeDense`` follows the hloc dense-matcher contract: ``{"image0", "image1"}`` (1, 1, H, W) ->
 unbatched ``keypoints0`` (sub-pixel, "refined"), ``keypoints1`` (half-integer lattice), ``scores``. Its output is
 a pure function of the two images, so reruns are reproducible; a (nearly) black image gives zero matches.
 Use it with ``conf["model"] = {"name": "tests.test_matching_fakes:FakeDense", ...}``.

@@ -1,4 +1,4 @@
-"""match_dense.main end to end with a fake matcher: hloc's HDF5 layout (spec §8), naming (§4), bad input, stages."""
+"""match_dense.main end to end with a fake matcher: hloc's HDF5 layout, naming, bad input, stages."""
 
 from pathlib import Path
 
@@ -41,7 +41,7 @@ def read_raw(path):
 
 
 def check_layout(features_path, matches_path, pairs, quantized):
-    """Every group/dataset/dtype/shape of spec §8.1/8.2, and nothing else."""
+    """Every group/dataset/dtype/shape of hloc's features and matches files, and nothing else."""
     feats = walk_h5(features_path)
     assert set(feats) == {f"{n}/{d}" for n in quantized for d in ("keypoints", "score")}
     with h5py.File(features_path, "r") as fd:

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from tests.helpers import merge_in_memory
 from tests.test_matching_reference import ref_kpids_to_matches0, ref_merge, ref_to_cpts
 from vmatcher_hloc.matching import merge
 
@@ -57,7 +58,7 @@ def test_merge_equals_reference(conf, max_kps, discrete):
     for _ in range(3):
         names, pairs, raw = random_scene(rng, discrete=discrete)
         required = set(n for p in pairs for n in p)
-        ours = merge.merge_in_memory(conf, pairs, raw, required, max_kps=max_kps)
+        ours = merge_in_memory(conf, pairs, raw, required, max_kps=max_kps)
         assert_same(ours, ref_merge(conf, pairs, raw, required, max_kps=max_kps))
 
 
@@ -71,7 +72,7 @@ def test_merge_with_fixed_references_and_localization_mode(max_kps):
         fixed = {n: rng.uniform(-0.5, 90, size=(int(rng.integers(0, 300)), 2)).astype(np.float32)
                  for n in names[:3]}
         required = set(n for p in pairs for n in p) - set(fixed)
-        ours = merge.merge_in_memory(conf, pairs, raw, required, fixed=fixed, max_kps=max_kps)
+        ours = merge_in_memory(conf, pairs, raw, required, fixed=fixed, max_kps=max_kps)
         assert_same(ours, ref_merge(conf, pairs, raw, required, fixed=fixed, max_kps=max_kps))
 
 
@@ -81,7 +82,7 @@ def test_merge_localization_mode_keeps_raw_query_keypoints():
     k0 = (grid + rng.uniform(-0.3, 0.3, grid.shape)).astype(np.float32)  # 200 points 10 px apart
     raw = {("q.jpg", "db.jpg"): (k0, k0 + 1, rng.uniform(0.1, 1, 200).astype(np.float32))}
     fixed = {"db.jpg": (k0 + 1)[:150]}
-    feats, matches = merge.merge_in_memory(dict(max_error=2, cell_size=8), list(raw), raw, {"q.jpg"}, fixed=fixed)
+    feats, matches = merge_in_memory(dict(max_error=2, cell_size=8), list(raw), raw, {"q.jpg"}, fixed=fixed)
     assert np.array_equal(feats["q.jpg"][0], k0)  # each distinct raw coordinate is its own keypoint
     # the first 150 snap to their database keypoint (1.4 px away); the rest find none within 2 px
     assert np.array_equal(matches[("q.jpg", "db.jpg")][0], np.arange(150))
@@ -97,8 +98,8 @@ def test_merge_with_seeds_overwrite_mode(max_kps):
         required = set(n for p in pairs for n in p)
         seeds = {n: np.round(rng.uniform(-0.5, 90, size=(int(rng.integers(0, 60)), 2))).astype(np.float32) - 0.5
                  for n in sorted(required)[:3]}
-        ours = merge.merge_in_memory(conf, pairs, raw, required, seeds={n: (k, None) for n, k in seeds.items()},
-                                     max_kps=max_kps)
+        ours = merge_in_memory(conf, pairs, raw, required, seeds={n: (k, None) for n, k in seeds.items()},
+                               max_kps=max_kps)
         ref = ref_merge(conf, pairs, raw, required, seeds=seeds, max_kps=max_kps)
         assert_same(ours, ref)
     # a seed-only winning bin is a Python float in hloc -> float64 scores, reproduced

@@ -1,9 +1,10 @@
-"""A plain, obviously-correct reference of hloc's keypoint merging (spec §7), used to check the vectorised code.
+"""A plain, obviously-correct reference of hloc's keypoint merging, used to check the vectorised code.
 
 This is a line-by-line transcription of hloc 1.5 ``match_dense.py`` (``to_cpts``, ``assign_keypoints``,
 ``get_unique_matches``, ``kpids_to_matches0``, ``load_keypoints`` seeding, ``aggregate_matches``,
 ``assign_matches``) with the HDF5 reads replaced by a dict of raw matches. Python loops, tuples and ``Counter``s.
-The benchmark ``benchmarks/bench_merge.py`` imports it too.
+The benchmark ``benchmarks/bench_merge.py`` carries its own copy of the same transcription (it does not import
+the tests).
 """
 
 from collections import Counter, defaultdict
@@ -135,9 +136,9 @@ def ref_merge(conf, pairs, raw, required, fixed=None, seeds=None, max_kps=None):
     return features, matches
 
 
-# -- the reference reproduces the spec's worked examples -----------------------------------------------------------
+# -- the reference reproduces hand-worked examples ------------------------------------------------------------------
 
-def test_reference_to_cpts_examples():  # spec §7.1
+def test_reference_to_cpts_examples():  # cell centres of a ps-pixel grid, ps 0: unchanged
     assert ref_to_cpts(np.array([[0.2, 10.3]], np.float32), 1) == [(0.5, 10.5)]
     assert ref_to_cpts(np.array([[10.7, 3.49]], np.float32), 2) == [(11.5, 3.5)]
     assert ref_to_cpts(np.array([[10.7, 3.49]], np.float32), 8) == [(7.5, -0.5)]

@@ -16,6 +16,8 @@ from vmatcher_hloc.matching import core, main
 ROOT = Path(__file__).resolve().parents[1]
 NAMES = [f"seq/{i:02d}.png" for i in range(10)] + ["other dir/x 1.png"]
 
+pytestmark = pytest.mark.slow  # matching runs in subprocesses that get killed
+
 SCRIPT = r"""
 import json, os, signal, sys
 sys.path.insert(0, sys.argv[1])

@@ -164,3 +164,18 @@ def test_bn_fusion_is_exact_up_to_rounding() -> None:
         after = net.backbone(image)["feats_c"]
     assert "backbone.block_1.layer.weight" in net.state_dict()
     torch.testing.assert_close(after, before, atol=1e-5, rtol=1e-5)
+
+
+def test_output_keys_do_not_depend_on_training_mode() -> None:
+    """The fine matrices come with ``return_fine_matrices=True`` only, in train and eval mode alike."""
+    torch.manual_seed(0)
+    net = VMatcher(get_config("vmatcher-t", thr=0.0))
+    images = torch.rand(1, 1, 64, 64), torch.rand(1, 1, 64, 64)
+    keys = {}
+    with torch.no_grad():
+        for training in (True, False):
+            net.train(training)
+            keys[training] = set(net(*images))
+            keys[training, "fine"] = set(net(*images, return_fine_matrices=True))
+    assert keys[True] == keys[False] and keys[True, "fine"] == keys[False, "fine"]
+    assert keys[True, "fine"] - keys[True] == {"conf_matrix_f", "sim_matrix_ff"}

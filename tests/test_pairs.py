@@ -1,4 +1,4 @@
-"""Pair generators and the pairs text format (spec §1, §10)."""
+"""Pair generators and the pairs text format."""
 
 from collections import defaultdict
 

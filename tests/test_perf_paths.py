@@ -1,4 +1,4 @@
-"""Every inference fast path gives the plain path's result (issue 5), and bf16 stays close to fp32."""
+"""Every fast path gives the plain path's result, the kernels switch selects them, and bf16 stays close to fp32."""
 
 from __future__ import annotations
 
@@ -11,17 +11,26 @@ import torch.nn.functional as F
 
 from vmatcher_hloc import load_model
 from vmatcher_hloc.config import CoarseMatchingConfig, FineMatchingConfig, get_config
-from vmatcher_hloc.model.backbone import VGGBackbone, first_block_kernel
-from vmatcher_hloc.model.blocks import Block, use_fused_add_norm
+from vmatcher_hloc.model import kernels
+from vmatcher_hloc.model.backbone import VGGBackbone
 from vmatcher_hloc.model.coarse import CoarseMatching
-from vmatcher_hloc.model.common import conv_act, conv_add, conv_float_output, join_halves, map_pair
-from vmatcher_hloc.model.fine import FineMatching, FinePreprocess, _up2, gather_windows, upsampled_windows
+from vmatcher_hloc.model.common import join_halves, map_pair
+from vmatcher_hloc.model.fine import (FineMatching, FinePreprocess, _up2, conv_float_output, gather_windows,
+                                      upsampled_windows)
 from vmatcher_hloc.model.mamba import MambaVisionMixer, selective_scan
 
 from tests.helpers import FIXTURES
 
 BF16 = dict(device_type="cpu", dtype=torch.bfloat16)
 HAS_NUMBA = importlib.util.find_spec("numba") is not None
+
+
+@pytest.fixture
+def fresh_kernels():
+    """Backends imported afresh, and forgotten again after the test (a test may make one fail)."""
+    kernels.reset()
+    yield
+    kernels.reset()
 
 
 def features_with_ties(seed: int, n: int = 2, length: int = 300, width: int = 260) -> tuple[torch.Tensor, ...]:
@@ -33,10 +42,9 @@ def features_with_ties(seed: int, n: int = 2, length: int = 300, width: int = 26
     return f0, f1
 
 
-@pytest.mark.parametrize("kernels", [False, True])  # autograd on: the PyTorch ops; off: the numba kernels
 @pytest.mark.parametrize("cached", [True, False])
 @pytest.mark.parametrize("mode", ["full", "opt-fp32", "opt-bf16"])
-def test_chunked_coarse_selection_equals_full_matrix(mode: str, cached: bool, kernels: bool) -> None:
+def test_chunked_coarse_selection_equals_full_matrix(mode: str, cached: bool) -> None:
     skip, autocast = mode != "full", mode == "opt-bf16"
     thresholds = (0.0, 2e-5) if mode == "full" else (-1e9, 0.5)
     for seed, thr in enumerate(thresholds):
@@ -44,7 +52,7 @@ def test_chunked_coarse_selection_equals_full_matrix(mode: str, cached: bool, ke
                             max_cached=2 ** 26 if cached else 0)
         f0, f1 = features_with_ties(seed)
         hw0, hw1 = (15, 20), (13, 20)
-        with torch.autocast(**BF16, enabled=autocast), torch.set_grad_enabled(not kernels):
+        with torch.autocast(**BF16, enabled=autocast), torch.no_grad():
             ref = cm.select(cm.similarity(f0, f1), hw0, hw1)
             new = cm.select_chunked(f0, f1, hw0, hw1)
         assert len(ref["i_ids"]) > 20
@@ -72,51 +80,20 @@ def test_one_pass_full_selection_equals_full_matrix_and_two_pass(scale: float, t
     hw0, hw1 = (15, 20), (13, 20)
     cm = CoarseMatching(CoarseMatchingConfig(thr=thr), chunk_rows=37)
     ref = cm.select(cm.similarity(f0, f1), hw0, hw1)
-    one_pass = cm.select_chunked(f0, f1, hw0, hw1)  # autograd on: the PyTorch ops
-    with torch.no_grad():
-        one_pass_numba = cm.select_chunked(f0, f1, hw0, hw1)  # the numba kernels (where numba is installed)
+    one_pass = cm.select_chunked(f0, f1, hw0, hw1)
     monkeypatch.setattr(coarse, "ONE_PASS_MIN_THR", 2.0)
     two_pass = cm.select_chunked(f0, f1, hw0, hw1)
     assert len(ref["i_ids"]) > 60 and (ref["mconf"] < 2.7 * thr).sum() >= 5, ref["mconf"]
-    for other in (ref, two_pass, one_pass_numba):
+    for other in (ref, two_pass):
         for key in ("b_ids", "i_ids", "j_ids"):
             assert torch.equal(one_pass[key], other[key]), key
         torch.testing.assert_close(one_pass["mconf"], other["mconf"], rtol=1e-5, atol=1e-10)
-    assert not coarse._NUMBA.failed  # the kernels ran (or numba is missing: the PyTorch path twice)
-
-
-@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
-def test_coarse_kernel_failure_in_a_later_block_falls_back_for_the_whole_pair(monkeypatch, caplog) -> None:
-    from vmatcher_hloc.model import _coarse_numba, coarse
-
-    monkeypatch.setattr(coarse._NUMBA, "failed", False)
-    monkeypatch.setattr(coarse._NUMBA, "module", None)
-    calls, real = [], _coarse_numba.block_stats
-
-    def fails_on_the_third_block(*args):
-        calls.append(1)
-        if len(calls) == 3:
-            raise RuntimeError("Failed in nopython mode pipeline")
-        real(*args)
-
-    monkeypatch.setattr(_coarse_numba, "block_stats", fails_on_the_third_block)
-    g = torch.Generator().manual_seed(1)
-    f0 = torch.randn(1, 300, 256, generator=g)
-    f1 = f0[:, :260] + 0.5 * torch.randn(1, 260, 256, generator=g)
-    cm = CoarseMatching(CoarseMatchingConfig(thr=0.1), chunk_rows=37)
-    ref = cm.select(cm.similarity(f0, f1), (15, 20), (13, 20))
-    with torch.no_grad(), caplog.at_level("WARNING"):
-        new = cm.select_chunked(f0, f1, (15, 20), (13, 20))
-    assert len(calls) == 3 and coarse._NUMBA.failed and caplog.text.count("the numba kernel failed") == 1
-    assert len(ref["i_ids"]) > 100
-    for key in ("i_ids", "j_ids"):
-        assert torch.equal(ref[key], new[key])
 
 
 @pytest.mark.parametrize("skip_softmax", [False, True])
 def test_chunked_selection_takes_the_first_of_tied_mutual_maxima(skip_softmax: bool) -> None:
     """Row 0 has two equal columns, both maxima of their column (conf 0.5 each, or equal logits in Opt):
-    select() keeps the first, and so do the one-pass full path, the Opt path and their kernels."""
+    select() keeps the first, and so do the one-pass full path and the Opt path."""
     f0 = torch.zeros(1, 2, 256)
     f1 = torch.zeros(1, 3, 256)
     f0[0, 0, 0], f0[0, 1, 1] = 16.0, 16.0
@@ -125,12 +102,10 @@ def test_chunked_selection_takes_the_first_of_tied_mutual_maxima(skip_softmax: b
                                              skip_softmax=skip_softmax))
     ref = cm.select(cm.similarity(f0, f1), (1, 2), (1, 3))
     assert ref["i_ids"].tolist() == [0, 1] and ref["j_ids"].tolist() == [0, 2]
-    for grad in (True, False):  # the PyTorch ops and the numba kernels
-        with torch.set_grad_enabled(grad):
-            new = cm.select_chunked(f0, f1, (1, 2), (1, 3))
-        for key in ("i_ids", "j_ids"):
-            assert torch.equal(ref[key], new[key])
-        torch.testing.assert_close(new["mconf"], ref["mconf"], rtol=1e-5, atol=0)
+    new = cm.select_chunked(f0, f1, (1, 2), (1, 3))
+    for key in ("i_ids", "j_ids"):
+        assert torch.equal(ref[key], new[key])
+    torch.testing.assert_close(new["mconf"], ref["mconf"], rtol=1e-5, atol=0)
 
 
 def test_logsumexp_helpers_with_far_below_maximum_logits() -> None:
@@ -147,9 +122,8 @@ def test_logsumexp_helpers_with_far_below_maximum_logits() -> None:
     torch.testing.assert_close(online.result(), torch.logsumexp(x, 0), rtol=0, atol=1e-4)
 
 
-@pytest.mark.parametrize("kernels", [False, True])
 @pytest.mark.parametrize("skip_softmax", [True, False])
-def test_chunked_selection_when_the_first_row_maximum_is_not_its_columns(skip_softmax: bool, kernels: bool) -> None:
+def test_chunked_selection_when_the_first_row_maximum_is_not_its_columns(skip_softmax: bool) -> None:
     """Row 0 ties at columns 0 and 1, column 0's maximum is in row 1: the match of row 0 is column 1 (the
     first j that is both a row and a column maximum), which the chunked path finds on its tie path."""
     f0 = torch.zeros(1, 2, 256)
@@ -161,23 +135,21 @@ def test_chunked_selection_when_the_first_row_maximum_is_not_its_columns(skip_so
     cm = CoarseMatching(CoarseMatchingConfig(skip_softmax=skip_softmax, fp16matmul=False, thr=-1e9 if skip_softmax
                                              else 0.0, border_rm=0), chunk_rows=1)
     ref = cm.select(cm.similarity(f0, f1), (1, 2), (1, 2))
-    with torch.set_grad_enabled(not kernels):
-        new = cm.select_chunked(f0, f1, (1, 2), (1, 2))
+    new = cm.select_chunked(f0, f1, (1, 2), (1, 2))
     assert ref["i_ids"].tolist() == [0, 1] and ref["j_ids"].tolist() == [1, 0]
     for key in ("i_ids", "j_ids"):
         assert torch.equal(ref[key], new[key])
     torch.testing.assert_close(new["mconf"], ref["mconf"], rtol=1e-5, atol=0)
 
 
-@pytest.mark.parametrize("kernels", [False, True])
-def test_chunked_opt_selection_under_heavy_ties(kernels: bool) -> None:
+def test_chunked_opt_selection_under_heavy_ties() -> None:
     """Near-constant features (random weights do this) give rows with hundreds of tied bf16 logits."""
     g = torch.Generator().manual_seed(3)
     base = torch.randn(6, 256, generator=g) * 4
     f0 = base[torch.randint(0, 6, (1, 300), generator=g)]
     f1 = base[torch.randint(0, 6, (1, 260), generator=g)]
     cm = CoarseMatching(CoarseMatchingConfig(skip_softmax=True, fp16matmul=True, thr=-1e9), chunk_rows=50)
-    with torch.autocast(**BF16), torch.set_grad_enabled(not kernels):
+    with torch.autocast(**BF16):
         ref = cm.select(cm.similarity(f0, f1), (15, 20), (13, 20))
         new = cm.select_chunked(f0, f1, (15, 20), (13, 20))
     assert len(ref["i_ids"]) > 50
@@ -226,12 +198,21 @@ def test_window_kernel_equals_up2(size: int, pad: int, dtype: torch.dtype) -> No
     torch.set_num_threads(2)
 
 
-@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
-def test_bf16_window_kernel_failure_falls_back(monkeypatch, caplog) -> None:
-    from vmatcher_hloc.model import _fine_numba, fine
+class KernelCalls:
+    """Records the (backend, kernel) of every ``kernels.run`` call."""
 
-    monkeypatch.setattr(fine._NUMBA, "failed", False)
-    monkeypatch.setattr(fine._NUMBA, "module", None)
+    def __init__(self, monkeypatch):
+        self.calls, run = [], kernels.run
+        monkeypatch.setattr(kernels, "run", lambda name, kernel, *a, **k: (self.calls.append((name, kernel)),
+                                                                             run(name, kernel, *a, **k))[1])
+
+    def count(self, name: str, kernel: str) -> int:
+        return self.calls.count((name, kernel))
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+def test_bf16_window_kernel_failure_falls_back(monkeypatch, caplog, fresh_kernels) -> None:
+    from vmatcher_hloc.model import _fine_numba
 
     def broken(*args):
         raise RuntimeError("Failed in nopython mode pipeline\nmore")
@@ -242,15 +223,14 @@ def test_bf16_window_kernel_failure_falls_back(monkeypatch, caplog) -> None:
     with torch.inference_mode(), caplog.at_level("WARNING"):
         got = [upsampled_windows(half, b, cells, 4, 10, 8, 1) for _ in range(2)]
     assert all(torch.equal(g, gather_windows(_up2(half), b, cells, 4, 10, 8, 1)) for g in got)
-    assert caplog.text.count("the numba kernel failed") == 1 and fine._NUMBA.failed
+    assert caplog.text.count("the kernel windows failed") == 1 and "more" not in caplog.text
+    assert kernels.module("fine") is None  # disabled for good
 
 
 @pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
-def test_stage1_kernel_matches_torch_dual_softmax_up_to_near_ties() -> None:
-    """bf16 inference takes stage 1 from the numba kernel: the same argmax as torch's dual softmax, except
+def test_stage1_kernel_matches_torch_dual_softmax_up_to_near_ties(monkeypatch) -> None:
+    """Inference takes stage 1 from the "fine" backend: the same argmax as torch's dual softmax, except
     where two entries of conf_matrix_f tie to within float32 rounding (there: equal conf values)."""
-    from vmatcher_hloc.model import fine
-
     matching = FineMatching(get_config("vmatcher-t").fine)
     g = torch.Generator().manual_seed(5)
     win0, win1 = torch.randn(700, 64, 64, generator=g) * 3, torch.randn(700, 100, 64, generator=g) * 3
@@ -259,29 +239,67 @@ def test_stage1_kernel_matches_torch_dual_softmax_up_to_near_ties() -> None:
     with torch.inference_mode():
         ref = matching._stage1_argmax(win0, win1, kernel=False)
         new = matching._stage1_argmax(win0, win1, kernel=True)
-        assert fine._NUMBA.get() is not None
+        assert kernels.applies("fine", win0, win1) is not None
         conf = matching._conf_f(win0, win1).flatten(1)
     differ = (ref != new).nonzero()[:, 0]
     assert len(differ) < 0.02 * len(ref)
     torch.testing.assert_close(conf[differ].gather(1, new[differ, None]), conf[differ].gather(1, ref[differ, None]),
                                rtol=2e-6, atol=0)
-    with torch.inference_mode(), torch.autocast(**BF16):  # the inference path dispatches to the kernel
-        calls = []
-        original = fine._NUMBA.run
-        fine._NUMBA.run = lambda name, *a, **k: (calls.append(name), original(name, *a, **k))[1]
-        try:
-            idx, _ = matching._stage1_blocks(win0.bfloat16(), win1.bfloat16())
-        finally:
-            fine._NUMBA.run = original
-    assert calls.count("dual_softmax_argmax") == math.ceil(len(win0) / matching.block) and idx.shape == (700,)
-    with torch.inference_mode():  # fp32 inference takes it too
-        calls.clear()
-        fine._NUMBA.run = lambda name, *a, **k: (calls.append(name), original(name, *a, **k))[1]
-        try:
-            idx, _ = matching._stage1_blocks(win0, win1)
-        finally:
-            fine._NUMBA.run = original
-    assert calls.count("dual_softmax_argmax") == math.ceil(len(win0) / matching.block) and torch.equal(idx, new)
+    blocks = math.ceil(len(win0) / matching.block)
+    spy = KernelCalls(monkeypatch)
+    with torch.inference_mode(), torch.autocast(**BF16):  # the bf16 inference path dispatches to the kernel
+        idx, _ = matching._stage1_blocks(win0.bfloat16(), win1.bfloat16())
+    assert spy.count("fine", "dual_softmax_argmax") == blocks and idx.shape == (700,)
+    with torch.inference_mode():  # fp32 inference too
+        idx, _ = matching._stage1_blocks(win0, win1)
+    assert spy.count("fine", "dual_softmax_argmax") == 2 * blocks and torch.equal(idx, new)
+    with kernels.use("torch"), torch.inference_mode():  # the switch: the PyTorch dual softmax
+        idx, _ = matching._stage1_blocks(win0, win1)
+    assert spy.count("fine", "dual_softmax_argmax") == 2 * blocks and torch.equal(idx, ref)
+
+
+def test_backend_applies_by_device_autograd_and_switch() -> None:
+    """The one decision: a backend without a backward (fine) stays off where an input needs a gradient,
+    one with a backward (scan) does not; neither runs on another device or with the switch at "torch"."""
+    x, w = torch.randn(3), torch.randn(3, requires_grad=True)
+    with pytest.raises(ValueError, match="unknown kernels mode"):
+        kernels.set_mode("numba")
+    assert kernels.mode() == "auto"
+    assert kernels.applies("scan_cuda", x) is None  # a CPU tensor
+    if HAS_NUMBA:
+        assert kernels.applies("fine", x) is not None and kernels.applies("scan", x, w) is not None
+        assert kernels.applies("fine", x, w) is None
+        with torch.no_grad():
+            assert kernels.applies("fine", x, w) is not None  # no graph is recorded
+    with kernels.use("torch"):
+        assert kernels.mode() == "torch" and kernels.applies("fine", x) is None and kernels.applies("scan", x) is None
+        with pytest.raises(ValueError, match="'torch'"):
+            selective_scan(torch.randn(1, 16, 5), torch.randn(1, 16, 5), -torch.rand(16, 4), torch.randn(1, 4, 5),
+                           torch.randn(1, 4, 5), None, impl="numba")
+    assert kernels.mode() == "auto"
+
+
+def test_kernels_switch_gives_the_same_matches_and_changes_the_path(monkeypatch) -> None:
+    """Fixture T (real images, fp32): kernels="auto" runs the scan and fine backends (where numba is
+    installed), kernels="torch" none of them, with the same matches."""
+    inputs = torch.load(FIXTURES / "parity_T" / "inputs.pt", weights_only=True)
+    matcher = load_model("vmatcher-t", weights=FIXTURES / "parity_T" / "vmatcher_T_random.ckpt", device="cpu",
+                         precision="fp32", thr=0.0, fp16matmul=False)
+    spy = KernelCalls(monkeypatch)
+    out = {}
+    for mode in ("auto", "torch"):
+        with kernels.use(mode):
+            out[mode] = matcher.forward(inputs["diff/image0"], inputs["diff/image1"], return_conf_matrix=False)
+        out[mode]["calls"] = set(spy.calls)
+        spy.calls.clear()
+    auto, torch_only = out["auto"], out["torch"]
+    if HAS_NUMBA:
+        assert {("scan", "scan"), ("fine", "windows"), ("fine", "dual_softmax_argmax")} <= auto["calls"]
+    assert torch_only["calls"] == set() and len(auto["i_ids"]) > 10
+    for key in ("b_ids", "i_ids", "j_ids", "idx_l", "idx_r"):
+        assert torch.equal(auto[key], torch_only[key]), key
+    for key in ("mconf", "mkpts0_f", "mkpts1_f"):
+        torch.testing.assert_close(auto[key], torch_only[key], rtol=1e-5, atol=1e-4)
 
 
 @pytest.mark.parametrize("size,pad", [(8, 0), (10, 1)])
@@ -326,50 +344,8 @@ def test_fine_matching_blocks_equal_full_matrices() -> None:
         torch.testing.assert_close(new[key], ref[key], rtol=0, atol=1e-5)
 
 
-def test_fused_conv_act_equals_conv_then_activation() -> None:
-    torch.manual_seed(0)
-    conv = torch.nn.Conv2d(8, 16, 3, padding=1)
-    x = torch.randn(2, 8, 9, 11)
-    for act, ref_fn in (("relu", F.relu), ("leaky_relu", lambda y: F.leaky_relu(y, 0.01))):
-        with torch.no_grad():
-            ref = ref_fn(conv(x))
-            torch.testing.assert_close(conv_act(conv, x, act), ref, rtol=0, atol=1e-6)
-            with torch.autocast(**BF16):
-                out = conv_act(conv, x.contiguous(memory_format=torch.channels_last), act)
-            assert out.dtype == torch.bfloat16
-            torch.testing.assert_close(out.float(), ref, rtol=0.02, atol=0.05)
-        y = conv_act(conv, x, act)  # autograd: plain ops
-        assert y.requires_grad and torch.equal(y, ref)
-
-
-def test_fused_gated_mlp_matches_fp32_at_least_as_well_as_plain_bf16() -> None:
-    """bf16 inference takes the two oneDNN kernels (SiLU and product as post-ops); training the plain ops."""
-    from vmatcher_hloc.model.common import linear_silu_gate
-    from vmatcher_hloc.model.mlp import GatedMLP
-
-    torch.manual_seed(0)
-    mlp = GatedMLP().eval()
-    x = torch.randn(2, 300, 256)
-    with torch.no_grad():
-        ref = mlp.forward_single(x)
-        assert linear_silu_gate(mlp.fc1, x) is None  # fp32: the plain path (parity)
-        with torch.autocast(**BF16):
-            hidden = linear_silu_gate(mlp.fc1, x)
-            assert hidden is not None and hidden.shape == (2, 300, 512)
-            fused = mlp.forward_single(x)
-            a, gate = mlp.fc1(x).chunk(2, dim=-1)
-            plain = mlp.fc2(a * F.silu(gate))
-    assert fused.dtype == torch.bfloat16
-    fused_err, plain_err = (fused.float() - ref).abs().max(), (plain.float() - ref).abs().max()
-    assert fused_err <= 1.1 * plain_err and fused_err < 0.02 * ref.abs().max()
-    with torch.autocast(**BF16):  # autograd: plain ops, gradients flow
-        assert linear_silu_gate(mlp.fc1, x) is None
-        mlp.forward_single(x).float().sum().backward()
-    assert mlp.fc1.weight.grad is not None
-
-
 def test_gated_mlp_split_weights_equal_the_reference_chunks() -> None:
-    """fc1 as two weight halves (inference in place, training out of place) = fc1 then chunk (spec §5.6)."""
+    """fc1 as two weight halves (inference in place, training out of place) = fc1 then chunk."""
     from vmatcher_hloc.model.mlp import GatedMLP
 
     torch.manual_seed(1)
@@ -385,10 +361,6 @@ def test_gated_mlp_split_weights_equal_the_reference_chunks() -> None:
         torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5)
     with torch.no_grad():
         torch.testing.assert_close(mlp.forward_single(x), ref, rtol=1e-5, atol=1e-6)
-
-
-def build_block(kind: str) -> Block:
-    return Block(kind, get_config("vmatcher-t")).eval()
 
 
 def reference_mixer(m: MambaVisionMixer, u: torch.Tensor) -> torch.Tensor:
@@ -446,70 +418,20 @@ def test_backbone_fused_equals_unfused() -> None:
 
 
 @pytest.mark.parametrize("train", [False, True])
-def test_backbone_first_block_runs_in_float32_under_bf16_autocast(train: bool, monkeypatch) -> None:
-    """block_1 computes in float32 and its result is rounded to bf16 once (by block_2's bf16 conv, or by
-    the inference kernel's store): the bf16 rounding of its *inputs* cost 0.06 homography AUC@3 with the
-    shipped weights."""
-    from vmatcher_hloc.model import backbone as backbone_module
-
+def test_backbone_first_block_runs_in_float32_under_bf16_autocast(train: bool) -> None:
+    """block_1 computes in float32 and its result is rounded to bf16 once, by block_2's bf16 conv: the bf16
+    rounding of its *inputs* cost homography accuracy with the shipped weights."""
     torch.manual_seed(0)
     backbone = VGGBackbone().train(train)
     if not train:
         backbone.eval().fuse()
     seen = {}
     backbone.block_1.register_forward_hook(lambda mod, args, out: seen.update(inp=args[0].dtype, out=out.dtype))
-    kernel_dtypes = []
-    original = backbone_module.first_block_kernel
-    monkeypatch.setattr(backbone_module, "first_block_kernel",
-                        lambda conv, x, dtype: (kernel_dtypes.append((x.dtype, dtype)), original(conv, x, dtype))[1])
     image = torch.rand(1, 1, 64, 48).contiguous(memory_format=torch.channels_last)
     with torch.set_grad_enabled(train), torch.autocast(**BF16):
         out = backbone(image)
-    if train or not HAS_NUMBA:
-        assert seen == {"inp": torch.float32, "out": torch.float32}
-    else:  # the kernel reads the float32 image and sums in float32
-        assert kernel_dtypes == [(torch.float32, torch.bfloat16)] and not seen
+    assert seen == {"inp": torch.float32, "out": torch.float32}
     assert out["feats_x1"].dtype == torch.bfloat16  # the other blocks stay bf16
-
-
-@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
-@pytest.mark.parametrize("size", [(64, 48), (40, 72), (33, 21)])
-def test_first_block_kernel_equals_the_fused_conv(size: tuple[int, int]) -> None:
-    """float32: oneDNN's conv + ReLU up to summation order; bf16: that float32 result rounded once."""
-    torch.manual_seed(1)
-    backbone = VGGBackbone().eval()
-    backbone.fuse()
-    conv = backbone.block_1.layer
-    image = torch.rand(2, 1, *size)
-    with torch.no_grad():
-        ref = F.relu(F.conv2d(image.double(), conv.weight.double(), conv.bias.double(), 2, 1))
-        got = first_block_kernel(conv, image, torch.float32)
-        got_bf16 = first_block_kernel(conv, image, torch.bfloat16)
-    assert got.shape == ref.shape and got.is_contiguous(memory_format=torch.channels_last)
-    torch.testing.assert_close(got.double(), ref, rtol=0, atol=1e-5)
-    rounded = got.bfloat16()
-    assert got_bf16.dtype == torch.bfloat16 and (got_bf16 == rounded).float().mean() > 0.999
-    torch.testing.assert_close(got_bf16.float(), rounded.float(), rtol=2 ** -7, atol=0)
-    with torch.enable_grad():
-        assert first_block_kernel(conv, image, torch.float32) is None  # autograd: the module's conv
-
-
-@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
-def test_first_block_kernel_failure_falls_back_to_the_conv(monkeypatch, caplog) -> None:
-    from vmatcher_hloc.model import _backbone_numba, backbone as backbone_module
-
-    monkeypatch.setattr(backbone_module._NUMBA, "failed", False)
-    monkeypatch.setattr(backbone_module._NUMBA, "module", None)
-    monkeypatch.setattr(_backbone_numba, "conv3x3_s2_relu", lambda *a: (_ for _ in ()).throw(RuntimeError("boom")))
-    torch.manual_seed(2)
-    backbone = VGGBackbone().eval()
-    backbone.fuse()
-    image = torch.rand(1, 1, 32, 40)
-    with torch.no_grad(), caplog.at_level("WARNING"):
-        got = [backbone(image)["feats_x1"] for _ in range(2)]
-        ref = backbone.block_3(backbone.block_2(F.relu(backbone.block_1.layer(image))))
-    assert all(torch.equal(g, ref) for g in got)
-    assert caplog.text.count("the numba kernel failed") == 1 and backbone_module._NUMBA.failed
 
 
 def test_bf16_matches_stay_close_to_fp32() -> None:
@@ -527,24 +449,9 @@ def test_bf16_matches_stay_close_to_fp32() -> None:
     assert coarse >= 0.8 and (dist.min(1).values <= 1.0).float().mean() >= 0.5, coarse
 
 
-def test_fused_conv_add_equals_conv_plus_other() -> None:
-    torch.manual_seed(0)
-    conv = torch.nn.Conv2d(64, 128, 1, bias=False)
-    x, other = torch.randn(2, 64, 12, 16), torch.randn(2, 128, 12, 16)
-    kept = other.clone()
-    with torch.no_grad():
-        ref = conv(x) + other
-        torch.testing.assert_close(conv_add(conv, x, other), ref, rtol=0, atol=1e-5)
-        with torch.autocast(**BF16):
-            out = conv_add(conv, x.contiguous(memory_format=torch.channels_last),
-                           other.bfloat16().contiguous(memory_format=torch.channels_last))
-    assert torch.equal(other, kept) and out.dtype == torch.bfloat16
-    torch.testing.assert_close(out.float(), ref, rtol=0.02, atol=0.05)
-
-
 def test_conv_float_output_is_the_float32_conv_of_the_bf16_operands() -> None:
-    """At bf16 inference: a float32 result ~1e-5 (relative) from the float32 conv of the bf16-rounded
-    input and weights, 100x closer than the plain bf16 conv; elsewhere the plain conv."""
+    """Under bf16 autocast: the float32 conv of the bf16-rounded input and weights, 100x closer to it than
+    the plain bf16 conv, with and without autograd; elsewhere the plain conv."""
     torch.manual_seed(0)
     conv = torch.nn.Conv2d(32, 16, 3, padding=1, bias=False)
     x = torch.randn(2, 32, 10, 14).contiguous(memory_format=torch.channels_last)
@@ -556,22 +463,9 @@ def test_conv_float_output_is_the_float32_conv_of_the_bf16_operands() -> None:
         scale = ref.abs().max().item()
         err, plain_err = ((out - ref).abs().max() / scale).item(), ((plain - ref).abs().max() / scale).item()
         assert err < 2e-5 and plain_err > 100 * err, (err, plain_err)
-        assert torch.equal(conv_float_output(conv, x), conv(x))  # fp32 inference: the plain conv
-    y = conv_float_output(conv, x)  # autograd: the plain conv
-    assert y.requires_grad and torch.allclose(y, conv(x))
-
-
-def test_fused_add_rms_norm_equals_plain_prenorm() -> None:
-    torch.manual_seed(0)
-    block = build_block("mlp")
-    block.norm.weight.data.uniform_(0.5, 1.5)
-    x, residual = torch.randn(2, 300, 256).bfloat16(), torch.randn(2, 300, 256)
-    with torch.no_grad():
-        assert use_fused_add_norm(x, residual)
-        out, new_residual = block._prenorm(x, residual)
-        ref_residual = x + residual
-        ref = block.norm(ref_residual, out_dtype=torch.bfloat16)
-    assert torch.equal(new_residual, ref_residual) and out.dtype == torch.bfloat16
-    diff = (out.float() - ref.float()).abs()
-    assert (diff <= ref.float().abs() * 2 ** -7).all() and (diff == 0).float().mean() > 0.99  # at most 1 bf16 ulp
-    assert not use_fused_add_norm(x.requires_grad_(False).float(), residual)
+        assert torch.equal(conv_float_output(conv, x), conv(x))  # fp32: the plain conv
+    with torch.autocast(**BF16):
+        y = conv_float_output(conv, x)  # autograd: the same values, differentiable
+    assert y.requires_grad and torch.equal(y, out)
+    y.sum().backward()
+    assert conv.weight.grad is not None

@@ -50,6 +50,7 @@ def _has_mallinfo2() -> bool:
     return True
 
 
+@pytest.mark.slow  # two fresh interpreters importing torch
 @pytest.mark.skipif(not sys.platform.startswith("linux") or not _has_mallinfo2(), reason="needs glibc >= 2.33")
 def test_import_keeps_large_freed_blocks_in_the_heap() -> None:
     tuned = _probe()

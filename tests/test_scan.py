@@ -5,15 +5,23 @@ from __future__ import annotations
 import importlib.util
 import logging
 import sys
+import types
 
 import pytest
 import torch
 
-from vmatcher_hloc.model import scan
+from vmatcher_hloc.model import kernels, scan
 
 HAS_NUMBA = importlib.util.find_spec("numba") is not None
 REF = scan.selective_scan_ref  # unpatched, for fakes
 IMPLS = ["chunked", pytest.param("numba", marks=pytest.mark.skipif(not HAS_NUMBA, reason="numba missing"))]
+
+
+@pytest.fixture(autouse=True)
+def _fresh_kernels():
+    """A backend made to fail by one test is imported afresh for the next."""
+    yield
+    kernels.reset()
 
 
 def make_inputs(b=2, d=8, n=16, l=37, delta_range=(-5.0, 2.0), a_range=(1.0, 16.0), seed=0,
@@ -166,7 +174,7 @@ def test_numba_training_kernels_match_chunked_gradients(case, autocast):
 
 @pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
 def test_numba_training_kernel_failure_falls_back_to_chunked(monkeypatch, caplog):
-    _reset_numba_state(monkeypatch)
+    kernels.reset()
     from vmatcher_hloc.model import _scan_numba
 
     def broken(*a):
@@ -175,10 +183,10 @@ def test_numba_training_kernel_failure_falls_back_to_chunked(monkeypatch, caplog
     monkeypatch.setattr(_scan_numba, "scan_lanes", broken)
     x = make_inputs(d=16)
     u = x.pop("u").requires_grad_()
-    with caplog.at_level(logging.WARNING, logger=scan.__name__):
+    with caplog.at_level(logging.WARNING, logger=kernels.__name__):
         y = scan.selective_scan(u, **x, impl="numba")
     y.sum().backward()
-    assert "numba kernel failed" in caplog.text and torch.isfinite(u.grad).all()
+    assert "the kernel scan_with_states failed" in caplog.text and torch.isfinite(u.grad).all()
     assert rel_err(y, scan.selective_scan_ref(u.detach(), **x)) < 1e-5
 
 
@@ -249,6 +257,29 @@ def test_auto_dispatch(monkeypatch):
         scan.selective_scan(**x, impl="numba")
 
 
+def test_kernels_switch_torch_makes_auto_chunked(monkeypatch):
+    """kernels mode "torch": "auto" is the chunked scan on the CPU and on "CUDA" (mamba_ssm importable),
+    and the compiled implementations cannot be asked for."""
+    x = make_inputs(d=32, l=12)
+    spy = Spy(monkeypatch)
+    with kernels.use("torch"):
+        scan.selective_scan(**x)
+        scan.selective_scan(**{**x, "D": x["D"].clone().requires_grad_()})
+        for impl in ("numba", "cuda"):
+            with pytest.raises(ValueError, match="'torch'"):
+                scan.selective_scan(**x, impl=impl)
+    fake, mamba_calls = types.ModuleType("fake_mamba"), []
+    fake.selective_scan_fn = fake_mamba(mamba_calls)
+    monkeypatch.setitem(sys.modules, kernels.BACKENDS["scan_cuda"].module, fake)
+    kernels.reset()
+    monkeypatch.setattr(scan, "_is_cuda", lambda t: True)
+    with kernels.use("torch"):
+        scan.selective_scan(**x)
+    assert spy.calls == ["selective_scan_chunked"] * 3 and not mamba_calls
+    scan.selective_scan(**x)  # "auto": the (fake) mamba_ssm kernel
+    assert spy.calls[-1] == "_scan_cuda" and mamba_calls == ["mamba"]
+
+
 def test_explicit_impl_errors(monkeypatch):
     x = make_inputs(l=5)
     with pytest.raises(ValueError, match="unknown impl"):
@@ -264,37 +295,32 @@ def test_explicit_impl_errors(monkeypatch):
 def test_cuda_impl_falls_back_when_mamba_missing(monkeypatch, caplog):
     x = make_inputs(l=9)
     monkeypatch.setattr(scan, "_is_cuda", lambda t: True)
-    monkeypatch.setattr(scan, "_mamba_fn", lambda: None)
-    monkeypatch.setitem(scan._state, "warned", set())
-    with caplog.at_level(logging.WARNING, logger=scan.__name__):
+    monkeypatch.setitem(sys.modules, kernels.BACKENDS["scan_cuda"].module, None)  # import -> ImportError
+    kernels.reset()
+    with caplog.at_level(logging.WARNING, logger=kernels.__name__):
         y = scan.selective_scan(**x, impl="cuda")
     assert "mamba_ssm" in caplog.text
     assert rel_err(y, scan.selective_scan_ref(**x)) < 1e-5
 
 
-def _reset_numba_state(monkeypatch):
-    monkeypatch.setattr(scan._NUMBA, "module", None)
-    monkeypatch.setattr(scan._NUMBA, "failed", False)
-
-
 def test_fallback_when_numba_import_fails(monkeypatch, caplog):
-    _reset_numba_state(monkeypatch)
+    kernels.reset()
     monkeypatch.setitem(sys.modules, "vmatcher_hloc.model._scan_numba", None)  # import -> ImportError
     monkeypatch.delattr(sys.modules["vmatcher_hloc.model"], "_scan_numba", raising=False)
     x = make_inputs(delta_range=(-20.0, 20.0), a_range=(1.0, 1e3))
     spy = Spy(monkeypatch)
-    with caplog.at_level(logging.WARNING, logger=scan.__name__):
+    with caplog.at_level(logging.WARNING, logger=kernels.__name__):
         y1 = scan.selective_scan(**x, impl="numba")
         y2 = scan.selective_scan(**x)
     assert spy.calls == ["_scan_numba", "selective_scan_chunked", "selective_scan_chunked"]
-    assert caplog.text.count("numba is not importable") == 1  # warned once
+    assert caplog.text.count("_scan_numba is not importable") == 1  # warned once
     ref = scan.selective_scan_ref(**x)
     assert rel_err(y1, ref) < 1e-5 and rel_err(y2, ref) < 1e-5
 
 
 @pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
 def test_fallback_when_numba_kernel_fails(monkeypatch, caplog):
-    _reset_numba_state(monkeypatch)
+    kernels.reset()
     from vmatcher_hloc.model import _scan_numba
 
     calls = []
@@ -306,12 +332,12 @@ def test_fallback_when_numba_kernel_fails(monkeypatch, caplog):
     monkeypatch.setattr(_scan_numba, "scan_rows", broken)
     monkeypatch.setattr(_scan_numba, "scan_lanes", broken)
     x = make_inputs()
-    with caplog.at_level(logging.WARNING, logger=scan.__name__):
+    with caplog.at_level(logging.WARNING, logger=kernels.__name__):
         ys = [scan.selective_scan(**x, impl="numba")]
         n_calls = len(calls)
         ys.append(scan.selective_scan(**x, impl="numba"))
     assert n_calls >= 1 and len(calls) == n_calls  # not retried after the failure
-    assert caplog.text.count("numba kernel failed") == 1 and "more lines" not in caplog.text
+    assert caplog.text.count("the kernel scan failed") == 1 and "more lines" not in caplog.text
     ref = scan.selective_scan_ref(**x)
     assert all(rel_err(y, ref) < 1e-5 for y in ys)
 

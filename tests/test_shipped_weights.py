@@ -12,7 +12,8 @@ import vmatcher_hloc
 from vmatcher_hloc.demo import disparity_errors, stereo_pair
 from vmatcher_hloc.weights import shipped_weights
 
-pytestmark = pytest.mark.skipif(shipped_weights("vmatcher-t") is None, reason="no shipped vmatcher-t weights")
+pytestmark = [pytest.mark.slow,  # real-weights forwards on photos
+              pytest.mark.skipif(shipped_weights("vmatcher-t") is None, reason="no shipped vmatcher-t weights")]
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +52,7 @@ def test_middlebury_motorcycle_disparities(matcher) -> None:
 
 def test_enlarged_input_is_more_precise_in_original_pixels(matcher) -> None:
     """resize_force 2x on a crop of the motorcycle pair: the fine stage is precise to a fraction of the pixels
-    it sees, so errors in original pixels shrink (README, input scale). Measured (session 11): 0.494 within
-    1/3 px at the original size, 0.629 enlarged."""
+    it sees, so errors in original pixels shrink (README, input scale)."""
     left, right, disparity = stereo_pair()
     crop = (slice(120, 376), slice(200, 584))  # 256 x 384, on the motorcycle
     pair = [np.ascontiguousarray(im[crop]) for im in (left, right)]

@@ -91,9 +91,14 @@ def cmd_match_pair(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from .demo import run_demo
+    from .demo import map_synthetic_scene, print_map_report, run_demo
 
-    return run_demo(model_from_args(args), args.resize_max, args.resize_force, Path(args.out))
+    code = run_demo(model_from_args(args), args.resize_max, args.resize_force, Path(args.out))
+    if args.no_map:
+        return code
+    summary = map_synthetic_scene(Path(args.outputs), args.variant, args.weights, args.precision, args.device)
+    print_map_report(summary)
+    return code if summary["model"] is not None else 1
 
 
 def cmd_weights_list(args: argparse.Namespace) -> int:
@@ -152,6 +157,36 @@ def cmd_match(args: argparse.Namespace) -> int:
                           overwrite=args.overwrite)
     print(f"features: {feats}\nmatches: {matches}")
     return 0
+
+
+def cmd_map(args: argparse.Namespace) -> int:
+    from .sfm.mapping import format_summary, map_images
+
+    summary = map_images(args.images, args.outputs, pairs=args.pairs, conf=args.conf, variant=args.variant,
+                         weights=args.weights, mapper=args.mapper, camera_mode=args.camera_mode,
+                         camera_model=args.camera_model, camera_params=args.camera_params, max_kps=args.max_kps,
+                         resize_max=args.resize_max, descriptors=args.descriptors, viz=args.viz)
+    print(format_summary(summary))
+    return 0 if summary["model"] is not None else 1
+
+
+def cmd_triangulate(args: argparse.Namespace) -> int:
+    from .matching import get_conf, main as match_dense
+    from .sfm import triangulation
+    from .sfm.summary import summarize
+
+    conf = get_conf(args.conf)
+    for key in ("variant", "weights"):
+        if getattr(args, key) is not None:
+            conf["model"][key] = getattr(args, key)
+    if args.resize_max is not None:
+        conf["preprocessing"]["resize_max"] = args.resize_max
+    features, matches = match_dense(conf, args.pairs, args.images, args.outputs, max_kps=args.max_kps)
+    rec = triangulation.main(Path(args.outputs) / "sfm", args.reference, args.images, args.pairs, features, matches)
+    stats = summarize(rec)
+    print(f"triangulated {stats['num_points3D']} points in {stats['num_reg_images']} posed images, mean track "
+          f"length {stats['mean_track_length']:.2f}; model: {Path(args.outputs) / 'sfm'}")
+    return 0 if stats["num_points3D"] > 0 else 1
 
 
 def _wrote(pairs: list) -> int:
@@ -279,6 +314,37 @@ def _add_match_parser(subparsers: Any) -> None:
     p.set_defaults(func=cmd_match)
 
 
+def _add_map_parsers(subparsers: Any) -> None:
+    from .matching.confs import CONF_NAMES, confs
+
+    for name in ("map", "triangulate"):
+        if name == "map":
+            p = subparsers.add_parser("map", help="an image folder -> a COLMAP model (pairs, matching, SfM)")
+            p.add_argument("--pairs", default=None,
+                           help="exhaustive (default below 50 images), sequential:N, retrieval:K, or a pairs file")
+            p.add_argument("--descriptors", type=Path, default=None,
+                           help="hloc global-descriptor file for retrieval:K (default: computed from the network)")
+            p.add_argument("--mapper", default="incremental", choices=["incremental", "global", "hierarchical"])
+            p.add_argument("--camera-mode", default="auto", choices=["auto", "single", "per_image", "per_folder"])
+            p.add_argument("--camera-model", default=None, help="COLMAP camera model, e.g. SIMPLE_RADIAL, PINHOLE")
+            p.add_argument("--camera-params", default=None, help="its parameters, e.g. '500,320,240'")
+            p.add_argument("--viz", action="store_true", help="write a picture and an HTML view of the model")
+            p.set_defaults(func=cmd_map)
+        else:
+            p = subparsers.add_parser("triangulate", help="3-D points for the known poses of a COLMAP model")
+            p.add_argument("--reference", type=Path, required=True, help="COLMAP model with the known poses")
+            p.add_argument("--pairs", type=Path, required=True, help="pairs file")
+            p.set_defaults(func=cmd_triangulate)
+        p.add_argument("--images", type=Path, required=True, help="image folder")
+        p.add_argument("--outputs", type=Path, required=True, help="output folder (HDF5 files and sfm/)")
+        p.add_argument("--conf", default="vmatcher", choices=list(confs), metavar="CONF",
+                       help=f"dense conf: {', '.join(CONF_NAMES)} (default vmatcher)")
+        p.add_argument("--variant", type=_variant, default=None, help="model variant (default: the conf's, B)")
+        p.add_argument("--weights", default=None, help="official (default), shipped, random or a checkpoint path")
+        p.add_argument("--resize-max", type=int, default=None, help="long side for matching (default: the conf's)")
+        p.add_argument("--max-kps", type=_max_kps, default=8192, help="keypoints kept per image, or 'none'")
+
+
 def _add_weights_parser(subparsers: Any) -> None:
     from .registry import official_variants
 
@@ -328,6 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_model_arguments(p, variant="T", weights="shipped")
     add_resize_arguments(p)
     p.add_argument("--out", default="demo_matches.png", help="match picture to write")
+    p.add_argument("--outputs", default="demo_outputs", help="folder for the synthetic scene and its model")
+    p.add_argument("--no-map", action="store_true", help="only the stereo pair, no mapping")
     p.set_defaults(func=cmd_demo)
 
     p = subparsers.add_parser("match-pair", help="match two images, draw and/or export the matches")
@@ -340,6 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_match_pair)
 
     _add_match_parser(subparsers)
+    _add_map_parsers(subparsers)
     _add_pairs_parser(subparsers)
     _add_weights_parser(subparsers)
     _add_train_parser(subparsers)

@@ -1,5 +1,10 @@
-"""``vmatcher-hloc demo``: match the Middlebury motorcycle stereo pair shipped with scikit-image and score
-the matches against its ground-truth disparity (x_right = x_left - d; invalid pixels are +inf)."""
+"""``vmatcher-hloc demo``, offline with the shipped weights:
+
+1. match the Middlebury motorcycle stereo pair shipped with scikit-image and score the matches against its
+   ground-truth disparity (x_right = x_left - d; invalid pixels are +inf), drawing them;
+2. map a synthetic scene (:mod:`vmatcher_hloc.synthetic`) into a COLMAP model, align it to the ground truth
+   and report registered images and pose errors, with a picture of the reconstruction.
+"""
 
 from __future__ import annotations
 
@@ -46,6 +51,44 @@ def evaluate(result: dict[str, Any], disparity: np.ndarray) -> dict[str, float]:
         "median_error_px": float(np.median(errors[valid])) if n_valid else float("nan"),
         "errors": errors,
     }
+
+
+#: the demo's synthetic scene: small enough to map in well under a minute on two cores
+DEMO_SCENE = dict(num_views=6, image_size=(480, 360), seed=0)
+
+
+def map_synthetic_scene(outputs: Path, variant: str, weights: str, precision: str = "auto",
+                        device: str = "auto") -> dict[str, Any]:
+    """Render the demo scene, map it with ``vmatcher-hloc map``'s pipeline and compare with the ground truth."""
+    import pycolmap
+
+    from .matching import get_conf
+    from .sfm.alignment import align_and_compare
+    from .sfm.mapping import map_images
+    from .synthetic import make_scene
+
+    scene = make_scene(**DEMO_SCENE)
+    files = scene.write(Path(outputs) / "scene")
+    conf = get_conf("vmatcher")
+    conf["model"].update(variant=variant, weights=weights, precision=precision, device=device)
+    summary = map_images(files.images, Path(outputs) / "map", pairs="exhaustive", conf=conf, viz=True)
+    if summary["model"] is not None:
+        summary["gt"] = align_and_compare(pycolmap.Reconstruction(summary["model"]),
+                                          pycolmap.Reconstruction(str(files.gt_model)))
+    return summary
+
+
+def print_map_report(summary: dict[str, Any]) -> None:
+    from .sfm.mapping import format_summary
+
+    print(f"Synthetic scene ({DEMO_SCENE['num_views']} views, {DEMO_SCENE['image_size'][0]}x"
+          f"{DEMO_SCENE['image_size'][1]} px, exhaustive pairs) mapped with the same model:")
+    print("  " + format_summary(summary).replace("\n", "\n  "))
+    if "gt" in summary:
+        gt = summary["gt"]
+        print(f"  against ground truth (aligned by a similarity): median rotation error "
+              f"{gt['median_rotation_error_deg']:.3f} deg, median position error "
+              f"{100 * gt['median_centre_error'] / gt['scene_size']:.2f} % of the scene size")
 
 
 def run_demo(matcher, resize_max: int | None = None, resize_force: bool = False,

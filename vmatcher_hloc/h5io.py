@@ -1,14 +1,15 @@
-"""hloc's HDF5 layout (spec §1, §3, §8) and crash-safe writes of the features and matches files.
+"""hloc's HDF5 layout and crash-safe writes of the features and matches files.
 
 Layout (identical to hloc's ``match_dense``):
   features  ``/<image name>/keypoints`` float32 (N, 2), ``/<image name>/score`` (N,)
   matches   ``/<names_to_pair(n0, n1)>/{keypoints0, keypoints1, scores, matches0, matching_scores0}``
 
-Crash safety (spec §6.1 "known resume bug"): the final files are never modified in place. Raw dense
-matches go to a staging folder ``<matches>.partial/`` as small chunk files, each written to a temporary name and
-renamed (atomic). The final files are written as temporary copies and swapped in by a two-file commit: a
-``COMMIT.json`` record is written (atomically) before the renames and removed after them; a later run that finds
-the record finishes the renames first. A pair is therefore either complete in the final file or absent.
+Crash safety (hloc's resume counts a pair as done once its raw matches are written, even without ``matches0``):
+the final files are never modified in place. Raw dense matches go to a staging folder ``<matches>.partial/`` as
+small chunk files, each written to a temporary name and renamed (atomic). The final files are written as
+temporary copies and swapped in by a two-file commit: a ``COMMIT.json`` record is written (atomically) before the
+renames and removed after them; a later run that finds the record finishes the renames first. A pair is therefore
+either complete in the final file or absent.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import logging
 import os
 import shutil
 from pathlib import Path
-from typing import Iterable, Mapping, Optional, Tuple
+from typing import Iterable, Mapping
 
 import h5py
 import numpy as np
@@ -39,13 +40,13 @@ def names_to_pair_old(name0: str, name1: str) -> str:
     return names_to_pair(name0, name1, separator="_")
 
 
-def pair_keys(name0: str, name1: str) -> Tuple[Tuple[str, bool], ...]:
+def pair_keys(name0: str, name1: str) -> tuple[tuple[str, bool], ...]:
     """The four keys hloc's ``find_pair`` tries, in its order, with their ``reversed`` flag."""
     return ((names_to_pair(name0, name1), False), (names_to_pair(name1, name0), True),
             (names_to_pair_old(name0, name1), False), (names_to_pair_old(name1, name0), True))
 
 
-def find_pair(hfile: h5py.File, name0: str, name1: str) -> Tuple[str, bool]:
+def find_pair(hfile: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
     """Return ``(key, reversed)`` of a stored pair, trying new and legacy keys in both orders (hloc order)."""
     for key, reverse in pair_keys(name0, name1):
         if key in hfile:
@@ -105,7 +106,8 @@ def read_named_datasets(paths: list[Path], names: list[str], key: str) -> np.nda
             h.close()
 
 
-def get_keypoints(path: Path, name: str, return_uncertainty: bool = False):
+def get_keypoints(path: Path, name: str,
+                  return_uncertainty: bool = False) -> np.ndarray | tuple[np.ndarray, float | None]:
     """The ``keypoints`` array of an image (stored dtype), optionally with its ``uncertainty`` attribute."""
     with h5py.File(str(path), "r", libver="latest") as hfile:
         dset = hfile[name]["keypoints"]
@@ -114,7 +116,7 @@ def get_keypoints(path: Path, name: str, return_uncertainty: bool = False):
     return (p, uncertainty) if return_uncertainty else p
 
 
-def get_matches(path: Path, name0: str, name1: str) -> Tuple[np.ndarray, np.ndarray]:
+def get_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
     """``(matches (K, 2) [idx0, idx1], scores (K,))`` of a pair, columns flipped for a reversed key."""
     with h5py.File(str(path), "r", libver="latest") as hfile:
         pair, reverse = find_pair(hfile, name0, name1)
@@ -181,7 +183,7 @@ def start_copy(path: Path) -> Path:
     return tmp
 
 
-def commit(staging: Path, renames: Iterable[Tuple[Path, Path]]) -> None:
+def commit(staging: Path, renames: Iterable[tuple[Path, Path]]) -> None:
     """Swap finished temporary files in: record the renames, perform them, then drop the record."""
     renames = [(Path(a), Path(b)) for a, b in renames]
     for tmp, _ in renames:
@@ -300,7 +302,7 @@ class Staging:
         self._buffer.clear()
 
     # -- reading ---------------------------------------------------------------------------------------------
-    def read(self, key: str) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def read(self, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if key in self._buffer:
             return self._buffer[key][:3]
         chunk = self.index[key]
@@ -328,7 +330,7 @@ def _iter_pairs(fd: h5py.File):
                 yield grp.name.strip("/"), bool(grp.attrs.get("flipped", False))
 
 
-def check_name(name: str) -> Optional[str]:
+def check_name(name: str) -> str | None:
     """Reason why an image name cannot be stored as an HDF5 path (hloc layout), or None if it is fine."""
     if not name:
         return "empty name"

@@ -1,4 +1,4 @@
-"""Drop-in VMatcher for unmodified hloc scripts (spec §9): ``hloc.matchers.vmatcher`` + ``confs``.
+"""Drop-in VMatcher for unmodified hloc scripts: ``hloc.matchers.vmatcher`` + ``confs``.
 
 Usage::
 
@@ -28,7 +28,7 @@ import importlib.abc
 import importlib.machinery
 import sys
 import types
-from typing import Any, Dict
+from typing import Any
 
 from .matching.confs import confs as _confs
 from .matching.confs import DEFAULT_MODEL_CONF
@@ -36,7 +36,7 @@ from .matching.confs import DEFAULT_MODEL_CONF
 MODULE = "hloc.matchers.vmatcher"
 
 #: the VMatcher dense confs (hloc keys; ``model.name == "vmatcher"``), e.g. ``confs["vmatcher_aachen"]``
-confs: Dict[str, Dict[str, Any]] = copy.deepcopy(_confs)
+confs: dict[str, dict[str, Any]] = copy.deepcopy(_confs)
 
 
 def _define_model(base_model: type, module_name: str) -> type:

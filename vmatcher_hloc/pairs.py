@@ -1,4 +1,4 @@
-"""Image-pair generators writing hloc's pairs text format, and its parser (spec §1, §10).
+"""Image-pair generators writing hloc's pairs text format, and its parser.
 
 Format: one pair per line, ``name0 name1`` separated by one space, lines joined by ``\\n`` with no trailing newline.
 hloc splits lines on whitespace, so it cannot read names that contain spaces. Project decision: such a pair is
@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 from collections import defaultdict
 from pathlib import Path
-from typing import Dict, Iterable, List, Optional, Sequence, Tuple, Union
+from typing import TYPE_CHECKING, Iterable, Sequence
 
 import numpy as np
 
@@ -24,9 +24,17 @@ from .errors import ImageError, VMatcherError
 from .h5io import list_h5_names, names_with_dataset, read_named_datasets
 from .images import list_images as _list_image_files
 
+if TYPE_CHECKING:
+    import pycolmap
+    import scipy.sparse
+
 logger = logging.getLogger(__name__)
 
-Pair = Tuple[str, str]
+Pair = tuple[str, str]
+#: an image list: a list file (str or Path) or the names themselves
+Names = str | Path | Iterable[str]
+#: a name prefix or several
+Prefix = str | Sequence[str]
 
 
 class PairsError(VMatcherError):
@@ -36,7 +44,7 @@ class PairsError(VMatcherError):
 # ---------------------------------------------------------------------------------------------------------------
 # reading and writing
 
-def parse_pairs(path: Union[str, Path]) -> List[Pair]:
+def parse_pairs(path: str | Path) -> list[Pair]:
     """Pairs of a pairs file in file order (empty lines skipped; tab-separated lines may hold names with spaces)."""
     path = Path(path)
     if not path.is_file():
@@ -54,9 +62,9 @@ def parse_pairs(path: Union[str, Path]) -> List[Pair]:
     return pairs
 
 
-def parse_retrieval(path: Union[str, Path]) -> Dict[str, List[str]]:
+def parse_retrieval(path: str | Path) -> dict[str, list[str]]:
     """hloc ``parse_retrieval``: ``{name0: [name1, ...]}`` in file order."""
-    retrieval: Dict[str, List[str]] = defaultdict(list)
+    retrieval: dict[str, list[str]] = defaultdict(list)
     for q, r in parse_pairs(path):
         retrieval[q].append(r)
     return dict(retrieval)
@@ -71,7 +79,7 @@ def format_pair(name0: str, name1: str) -> str:
     return f"{name0} {name1}"
 
 
-def write_pairs(pairs: Iterable[Pair], output: Union[str, Path]) -> List[Pair]:
+def write_pairs(pairs: Iterable[Pair], output: str | Path) -> list[Pair]:
     """Write pairs in hloc's format (no trailing newline) and log their number; returns the pairs."""
     pairs = list(pairs)
     lines = [format_pair(a, b) for a, b in pairs]
@@ -97,7 +105,7 @@ def list_images(image_dir: str | Path) -> list[str]:
     return names
 
 
-def parse_image_list(path: Union[str, Path]) -> List[str]:
+def parse_image_list(path: str | Path) -> list[str]:
     """Names of an hloc image list (``name [camera ...]`` per line, ``#`` comments; a tab ends a name with spaces)."""
     names = []
     for line in Path(path).read_text().split("\n"):
@@ -110,7 +118,8 @@ def parse_image_list(path: Union[str, Path]) -> List[str]:
     return names
 
 
-def _names(image_list=None, image_dir=None, features=None, what="image list") -> Optional[List[str]]:
+def _names(image_list: Names | None = None, image_dir: Path | None = None, features: Path | None = None,
+           what: str = "image list") -> list[str] | None:
     if image_list is not None:
         if isinstance(image_list, (str, Path)):
             return parse_image_list(image_list)
@@ -125,9 +134,9 @@ def _names(image_list=None, image_dir=None, features=None, what="image list") ->
 # ---------------------------------------------------------------------------------------------------------------
 # generators
 
-def pairs_from_exhaustive(output: Path, image_list=None, features: Optional[Path] = None, ref_list=None,
-                          ref_features: Optional[Path] = None, image_dir: Optional[Path] = None,
-                          ref_dir: Optional[Path] = None) -> List[Pair]:
+def pairs_from_exhaustive(output: Path, image_list: Names | None = None, features: Path | None = None,
+                          ref_list: Names | None = None, ref_features: Path | None = None,
+                          image_dir: Path | None = None, ref_dir: Path | None = None) -> list[Pair]:
     """All pairs i < j of one image set, or the full product query x reference (hloc ``pairs_from_exhaustive``)."""
     names_q = _names(image_list, image_dir, features)
     if names_q is None:
@@ -140,9 +149,9 @@ def pairs_from_exhaustive(output: Path, image_list=None, features: Optional[Path
     return write_pairs(pairs, output)
 
 
-def pairs_from_sequential(output: Path, image_list=None, image_dir: Optional[Path] = None, window: int = 5,
-                          loop_closure: bool = False, retrieval: Optional[Path] = None,
-                          descriptors: Optional[Path] = None, num_loc: int = 5) -> List[Pair]:
+def pairs_from_sequential(output: Path, image_list: Names | None = None, image_dir: Path | None = None,
+                          window: int = 5, loop_closure: bool = False, retrieval: Path | None = None,
+                          descriptors: Path | None = None, num_loc: int = 5) -> list[Pair]:
     """Each image with its next ``window`` images (video / sequence order = list order, or sorted names).
 
     ``loop_closure``: the sequence is a loop, so the window wraps from the last images to the first ones.
@@ -203,7 +212,7 @@ def _read_descriptors(paths: Sequence[Path], names: Sequence[str], key: str = "g
 
 
 def _retrieve(descriptors, query_names, db_names, num_matched, db_descriptors=None,
-              exclude: Optional[np.ndarray] = None, min_score: float = 0.0) -> Dict[str, List[str]]:
+              exclude: np.ndarray | None = None, min_score: float = 0.0) -> dict[str, list[str]]:
     """Top-``num_matched`` database images per query by descriptor dot product.
 
     Masked: self-pairs, scores below ``min_score`` (hloc uses 0) and ``exclude`` (a query x database bool array).
@@ -226,7 +235,7 @@ def _retrieve(descriptors, query_names, db_names, num_matched, db_descriptors=No
     return out
 
 
-def _select(names_all: List[str], prefix=None, names=None) -> List[str]:
+def _select(names_all: list[str], prefix: Prefix | None = None, names: Names | None = None) -> list[str]:
     if prefix is not None:
         prefix = (prefix,) if isinstance(prefix, str) else tuple(prefix)
         selected = [n for n in names_all if n.startswith(prefix)]
@@ -238,9 +247,10 @@ def _select(names_all: List[str], prefix=None, names=None) -> List[str]:
     return names_all
 
 
-def pairs_from_retrieval(descriptors: Path, output: Path, num_matched: int, query_prefix=None, query_list=None,
-                         db_prefix=None, db_list=None, db_model: Optional[Path] = None,
-                         db_descriptors=None) -> List[Pair]:
+def pairs_from_retrieval(descriptors: Path, output: Path, num_matched: int, query_prefix: Prefix | None = None,
+                         query_list: Names | None = None, db_prefix: Prefix | None = None,
+                         db_list: Names | None = None, db_model: Path | None = None,
+                         db_descriptors: Path | list[Path] | tuple[Path, ...] | None = None) -> list[Pair]:
     """hloc ``pairs_from_retrieval``: top-k database images per query by global-descriptor similarity.
 
     Differences: query order is sorted (hloc's is set order); fewer database images than ``num_matched`` is
@@ -262,7 +272,8 @@ def pairs_from_retrieval(descriptors: Path, output: Path, num_matched: int, quer
     return write_pairs([(q, r) for q in query_names for r in ranked[q]], output)
 
 
-def pairs_from_retrieval_file(retrieval: Path, output: Path, num_matched: int, query_prefix=None) -> List[Pair]:
+def pairs_from_retrieval_file(retrieval: Path, output: Path, num_matched: int,
+                              query_prefix: Prefix | None = None) -> list[Pair]:
     """Keep the first ``num_matched`` pairs of each query of a ranked retrieval pairs file (e.g. hloc's NetVLAD-50)."""
     ranked = parse_retrieval(retrieval)
     if query_prefix is not None:
@@ -271,7 +282,7 @@ def pairs_from_retrieval_file(retrieval: Path, output: Path, num_matched: int, q
     return write_pairs([(q, r) for q, rs in ranked.items() for r in rs[:num_matched]], output)
 
 
-def covisibility_counts(model) -> Tuple[List[int], Dict[int, str], "scipy.sparse.csr_matrix"]:
+def covisibility_counts(model: pycolmap.Reconstruction) -> tuple[list[int], dict[int, str], scipy.sparse.csr_matrix]:
     """Image ids (sorted), names and the matrix of shared 3D-point observations of a pycolmap Reconstruction.
 
     Entry (i, j) = sum over 3D points of (#observations in image i) x (#observations in image j), i.e. hloc's
@@ -299,8 +310,8 @@ def covisibility_counts(model) -> Tuple[List[int], Dict[int, str], "scipy.sparse
     return ids, {i: model.images[i].name for i in ids}, covis
 
 
-def pairs_from_covisibility(model: Union[Path, "pycolmap.Reconstruction"], output: Path,
-                            num_matched: int) -> List[Pair]:
+def pairs_from_covisibility(model: Path | pycolmap.Reconstruction, output: Path,
+                            num_matched: int) -> list[Pair]:
     """hloc ``pairs_from_covisibility``: per image (by id), its ``num_matched`` most covisible images.
 
     Order: descending number of shared observations, ties by image id (hloc's tie order depends on numpy).

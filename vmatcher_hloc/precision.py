@@ -14,8 +14,7 @@ def cpu_has_fast_bf16() -> bool:
     """True when this CPU computes bf16 natively (AVX512-BF16 or AMX), where bf16 autocast pays off.
 
     oneDNN also *accepts* bf16 on plain AVX-512 (``mkldnn._is_mkldnn_bf16_supported()`` is True there), but
-    emulates it: on such a CPU (Xeon model 85, AVX-512 without BF16) a VMatcher-T training step ran 2.8x
-    slower in bf16 than in fp32, so only the native instruction sets count.
+    emulates it, slower than fp32, so only the native instruction sets count.
     """
     try:
         return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())

@@ -2,12 +2,11 @@
 vmatcher_hloc`` (each only where the user has not chosen a value; ``VMATCHER_TUNE_PROCESS=0`` skips both).
 
 - ``OMP_WAIT_POLICY=PASSIVE`` (before torch starts OpenMP): torch and numba each bring an OpenMP runtime;
-  spinning idle workers starve each other on small CPUs (measured 2-4x slower forwards on 2 cores).
+  spinning idle workers starve each other on small CPUs and slow the forward down several times.
 - glibc malloc: a fixed 32 MB mmap threshold and a 2 GB trim threshold (what ``MALLOC_MMAP_THRESHOLD_`` /
   ``MALLOC_TRIM_THRESHOLD_`` set), so the forward's freed activations stay in the heap and are reused
-  instead of being returned to the kernel and page-faulted back in on every call. VMatcher-T Opt fp32 at
-  640x480, 2 threads, two rounds of 6 runs: median 4.06 / 3.82 s without, 3.79 / 3.50 s with (no-AMX CPU,
-  a 5-10% gain). The cost: the process keeps up to its peak heap after a forward instead of shrinking.
+  instead of being returned to the kernel and page-faulted back in on every call (a few percent faster).
+  The cost: the process keeps up to its peak heap after a forward instead of shrinking.
 """
 
 from __future__ import annotations

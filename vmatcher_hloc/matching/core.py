@@ -1,4 +1,4 @@
-"""hloc ``match_dense.main`` / ``match_and_assign`` without hloc (spec §4, §6.1, §7), crash-safe and vectorised.
+"""hloc ``match_dense.main`` / ``match_and_assign`` without hloc, crash-safe and vectorised.
 
 Flow: parse and deduplicate pairs -> skip pairs complete in the matches file -> dense pass into the staging folder
 (resumable) -> aggregation (hloc order, :mod:`.merge`) -> write complete pairs and keypoints to temporary copies
@@ -19,7 +19,7 @@ import pprint
 import time
 from itertools import chain
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple, Union
+from typing import Sequence
 
 import h5py
 import numpy as np
@@ -45,7 +45,7 @@ class PairsError(VMatcherError):
     """Pairs that cannot be stored in hloc's layout (bad names, colliding pair keys)."""
 
 
-def unique_pairs(pairs: Sequence[Tuple[str, str]]) -> List[Tuple[str, str]]:
+def unique_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
     """Drop repeated pairs and reversed duplicates, keeping the first orientation, in file order."""
     seen, out = set(), []
     for a, b in pairs:
@@ -56,12 +56,12 @@ def unique_pairs(pairs: Sequence[Tuple[str, str]]) -> List[Tuple[str, str]]:
     return out
 
 
-def check_pairs(pairs: Sequence[Tuple[str, str]]) -> None:
+def check_pairs(pairs: Sequence[tuple[str, str]]) -> None:
     """Reject names hloc's layout cannot hold and distinct pairs that share a pair key."""
     bad = sorted({f"{n!r} ({why})" for n in chain.from_iterable(pairs) if (why := check_name(n))})
     if bad:
         raise PairsError(f"image names not usable as HDF5 paths: {', '.join(bad[:20])}")
-    owner: Dict[str, Tuple[str, str]] = {}
+    owner: dict[str, tuple[str, str]] = {}
     for p in pairs:
         for key in (names_to_pair(*p), names_to_pair(p[1], p[0])):
             other = owner.setdefault(key, p)
@@ -91,7 +91,7 @@ def fingerprint(conf: dict, image_dir: Path) -> str:
     return hashlib.sha1(blob.encode()).hexdigest()
 
 
-def _done_pairs(match_path: Path, pairs: Sequence[Tuple[str, str]]) -> set:
+def _done_pairs(match_path: Path, pairs: Sequence[tuple[str, str]]) -> set:
     """Pairs whose group (any of the four hloc keys) is complete in the matches file."""
     if not match_path.exists():
         return set()
@@ -99,7 +99,7 @@ def _done_pairs(match_path: Path, pairs: Sequence[Tuple[str, str]]) -> set:
         return {p for p in pairs if any(is_complete_pair(fd, k) for k, _ in pair_keys(*p))}
 
 
-def _load_features(paths: Sequence[Path], names: set) -> Tuple[Dict[str, np.ndarray], Dict[str, Optional[np.ndarray]]]:
+def _load_features(paths: Sequence[Path], names: set) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray | None]]:
     """Keypoints (and ``scores`` if stored) of ``names`` from reference files; a later file wins (hloc)."""
     name2ref = {}
     for i, p in enumerate(paths):
@@ -128,10 +128,10 @@ def _stats(values: Sequence[int]) -> str:
 
 
 @torch.no_grad()
-def match_and_assign(conf: Dict, pairs_path: Path, image_dir: Path, match_path: Path, feature_path_q: Path,
-                     feature_paths_refs: Optional[List[Path]] = None, max_kps: Optional[int] = 8192,
+def match_and_assign(conf: dict, pairs_path: Path, image_dir: Path, match_path: Path, feature_path_q: Path,
+                     feature_paths_refs: list[Path] | None = None, max_kps: int | None = 8192,
                      overwrite: bool = False, progress: bool = True) -> None:
-    """hloc ``match_and_assign`` (spec §6.1): dense matching, keypoint merging, (re)assignment, crash-safe writes."""
+    """hloc ``match_and_assign``: dense matching, keypoint merging, (re)assignment, crash-safe writes."""
     t_start = time.perf_counter()
     image_dir, match_path, feature_path_q = Path(image_dir), Path(match_path), Path(feature_path_q)
     refs = [Path(p) for p in (feature_paths_refs or [])]  # never mutate the caller's list (hloc does)
@@ -245,10 +245,10 @@ def match_and_assign(conf: Dict, pairs_path: Path, image_dir: Path, match_path: 
 
 
 @torch.no_grad()
-def main(conf: Dict, pairs: Path, image_dir: Path, export_dir: Optional[Path] = None,
-         matches: Optional[Path] = None, features: Optional[Union[Path, str]] = None,
-         features_ref: Optional[Union[Path, List[Path]]] = None, max_kps: Optional[int] = 8192,
-         overwrite: bool = False) -> Tuple[Path, Path]:
+def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = None,
+         matches: Path | None = None, features: Path | str | None = None,
+         features_ref: Path | list[Path] | None = None, max_kps: int | None = 8192,
+         overwrite: bool = False) -> tuple[Path, Path]:
     """hloc ``match_dense.main``: same arguments, output names and return value ``(features, matches)``."""
     logger.info("Extracting semi-dense features with configuration:\n%s", pprint.pformat(conf))
     pairs = Path(pairs)
@@ -277,8 +277,8 @@ def main(conf: Dict, pairs: Path, image_dir: Path, export_dir: Optional[Path] = 
     return features_q, Path(matches)
 
 
-def match_dense(conf: Dict, pairs: List[Tuple[str, str]], image_dir: Path, match_path: Path,
-                existing_refs: Optional[Sequence[str]] = ()) -> None:
+def match_dense(conf: dict, pairs: list[tuple[str, str]], image_dir: Path, match_path: Path,
+                existing_refs: Sequence[str] | None = ()) -> None:
     """hloc ``match_dense`` signature: raw dense matches of ``pairs`` into the staging folder of ``match_path``.
 
     (The final matches file receives a pair only together with its ``matches0``, see :func:`match_and_assign`.)

@@ -127,7 +127,7 @@ def register_matcher(name: str, factory: Callable[[dict], Callable]) -> None:
     MATCHERS[name] = factory
 
 
-def build_model(model_conf: dict[str, Any], device: torch.device):
+def build_model(model_conf: dict[str, Any], device: torch.device) -> Callable:
     name = model_conf["name"]
     if name in MATCHERS:
         factory = MATCHERS[name]
@@ -152,7 +152,8 @@ def resolve_dense_device(model_conf: dict[str, Any]) -> torch.device:
 # ---------------------------------------------------------------------------------------------------------------
 # the dense pass
 
-def valid_matches(kpts0: np.ndarray, kpts1: np.ndarray, scores: np.ndarray, pair: str):
+def valid_matches(kpts0: np.ndarray, kpts1: np.ndarray, scores: np.ndarray,
+                  pair: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Drop raw matches with non-finite values (they would break KD-trees and cell keys), with a warning."""
     ok = np.isfinite(kpts0).all(1) & np.isfinite(kpts1).all(1) & np.isfinite(scores)
     if not ok.all():

@@ -1,4 +1,4 @@
-"""Vectorised keypoint quantization, merging and match assignment with hloc's ``match_dense`` semantics (spec §7).
+"""Vectorised keypoint quantization, merging and match assignment with hloc's ``match_dense`` semantics.
 
 hloc turns raw dense matches into per-image keypoints with Python loops (a ``Counter`` per cell, tuples as dict
 keys). This module computes the same result with numpy, exactly:
@@ -20,7 +20,7 @@ import logging
 
 from collections import Counter, OrderedDict
 from itertools import chain
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from scipy.spatial import KDTree
@@ -68,7 +68,7 @@ def _group_first_argmax(ids: np.ndarray, scores: np.ndarray) -> np.ndarray:
 
 
 def kpids_to_matches0(kpt_ids0: np.ndarray, kpt_ids1: np.ndarray,
-                      scores: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+                      scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Keypoint ids of raw matches -> hloc ``matches0`` (int32) and ``matching_scores0`` (float16), mutual-best only."""
     valid = (kpt_ids0 != -1) & (kpt_ids1 != -1)
     m0 = np.asarray(kpt_ids0[valid], dtype=np.int64)
@@ -109,7 +109,7 @@ class FixedKeypoints:
     def __init__(self, keypoints: np.ndarray):
         self.keypoints = np.asarray(keypoints)
         self._tree = None
-        self._grids: Dict[float, tuple] = {}
+        self._grids: dict[float, tuple] = {}
 
     def __len__(self) -> int:
         return len(self.keypoints)
@@ -189,7 +189,7 @@ class Quantizer:
         self._keys = np.zeros(0, np.uint64)  # sorted cell keys
         self._ids = np.zeros(0, np.int64)  # their ids
         self._seq = 0  # running position in the contribution stream
-        self._buf: List[tuple] = []
+        self._buf: list[tuple] = []
         self._buf_len = 0
         # consolidated (cell, sub-bin) combos
         self._c_cell = np.zeros(0, np.int64)
@@ -216,8 +216,8 @@ class Quantizer:
             self._ids = np.insert(self._ids, pos[srt], ids_u[srt])
         return ids_u[inv.reshape(-1)]
 
-    def assign(self, kpts: np.ndarray, max_error: float, cell_size: Optional[float] = None,
-               weights: Optional[np.ndarray] = None) -> np.ndarray:
+    def assign(self, kpts: np.ndarray, max_error: float, cell_size: float | None = None,
+               weights: np.ndarray | None = None) -> np.ndarray:
         """Quantize raw keypoints into cells, add ``weights`` (None: Python 1.0) to their sub-bins; return cell ids."""
         n = len(kpts)
         if n == 0:
@@ -262,7 +262,7 @@ class Quantizer:
         self._c_cell, self._c_bkey, self._c_bxy = cell[first], bkey[first], bxy[first]
         self._c_sum, self._c_first, self._c_py = acc, pos[first], ~nonpy
 
-    def finalize(self, max_kps: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray]:
+    def finalize(self, max_kps: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Winning sub-bin per cell -> ``(keypoints float32 (K, 2), score (K,))``; top ``max_kps`` if truthy."""
         self.consolidate()
         cell, total, first = self._c_cell, self._c_sum, self._c_first
@@ -285,7 +285,7 @@ class Quantizer:
         return kps, score
 
 
-def sort_pairs(pairs: Sequence[Tuple[str, str]]) -> List[Tuple[str, str]]:
+def sort_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
     """hloc's aggregation order: by min(#pairs of name0, #pairs of name1), then the pair (images finish early)."""
     per_image = Counter(chain.from_iterable(pairs))
     return [p for _, p in sorted(zip([min(per_image[a], per_image[b]) for a, b in pairs], pairs))]
@@ -308,11 +308,13 @@ class LRU(OrderedDict):
         return value
 
 
-def aggregate(pairs: Sequence[Tuple[str, str]], read_raw, required: set, fixed: Dict[str, np.ndarray],
-              max_error: float, cell_size: Optional[float], max_kps: Optional[int] = None,
-              seeds: Optional[Dict[str, Tuple[np.ndarray, Optional[np.ndarray]]]] = None,
-              progress=None, on_finished=None):
-    """hloc ``aggregate_matches`` (spec §7.4) over ``pairs`` (already in aggregation order).
+def aggregate(pairs: Sequence[tuple[str, str]],
+              read_raw: Callable[[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]], required: set[str],
+              fixed: dict[str, np.ndarray], max_error: float, cell_size: float | None, max_kps: int | None = None,
+              seeds: dict[str, tuple[np.ndarray, np.ndarray | None]] | None = None, progress: Any = None,
+              on_finished: Callable[[str, np.ndarray, np.ndarray], None] | None = None
+              ) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict[tuple[str, str], tuple[np.ndarray, ...]]]:
+    """hloc ``aggregate_matches`` over ``pairs`` (already in aggregation order).
 
     ``read_raw(name0, name1) -> (kpts0, kpts1, scores)``; ``fixed``: keypoints of reference images; ``seeds``:
     existing keypoints of re-quantized images with their weights (None = 1.0). Returns ``(keypoints, matches0)``:
@@ -323,9 +325,9 @@ def aggregate(pairs: Sequence[Tuple[str, str]], read_raw, required: set, fixed: 
     seeds = seeds or {}
     remaining = Counter(chain.from_iterable(pairs))
     fixed_kp = {name: FixedKeypoints(kps) for name, kps in fixed.items()}
-    quant: Dict[str, Quantizer] = {}
-    done: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
-    matches: Dict[Tuple[str, str], Tuple[np.ndarray, np.ndarray]] = {}
+    quant: dict[str, Quantizer] = {}
+    done: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    matches: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
 
     def quantizer(name, dtype):
         q = quant.get(name)
@@ -373,27 +375,7 @@ def aggregate(pairs: Sequence[Tuple[str, str]], read_raw, required: set, fixed: 
 
 
 def assign_matches(kpts0: np.ndarray, kpts1: np.ndarray, scores: np.ndarray, ref0: FixedKeypoints,
-                   ref1: FixedKeypoints, max_error: float) -> Tuple[np.ndarray, np.ndarray]:
-    """Re-snap one pair's raw matches to final keypoints within ``max_error`` (hloc ``assign_matches``, spec §7.6)."""
+                   ref1: FixedKeypoints, max_error: float) -> tuple[np.ndarray, np.ndarray]:
+    """Re-snap one pair's raw matches to final keypoints within ``max_error`` (hloc ``assign_matches``)."""
     return kpids_to_matches0(ref0.assign(kpts0, max_error), ref1.assign(kpts1, max_error), scores)
 
-
-def merge_in_memory(conf: dict, pairs: Sequence[Tuple[str, str]], raw: dict, required: set,
-                    fixed: Optional[Dict[str, np.ndarray]] = None, seeds: Optional[dict] = None,
-                    max_kps: Optional[int] = None):
-    """Whole merging stage on in-memory raw matches ``raw[(n0, n1)] = (kpts0, kpts1, scores)`` (tests, benchmarks).
-
-    Returns ``({name: (keypoints, score)}, {pair: (matches0, matching_scores0)})``.
-    """
-    fixed = dict(fixed or {})
-    required = set(required) - set(fixed)
-    order = sort_pairs(list(pairs))
-    features, matches = aggregate(order, lambda a, b: raw[(a, b)], required, fixed, conf["max_error"],
-                                  conf["cell_size"], max_kps, seeds)
-    if max_kps is not None:
-        refs = {name: FixedKeypoints(kps) for name, kps in chain(fixed.items(),
-                                                                  ((n, f[0]) for n, f in features.items()))}
-        empty = FixedKeypoints(np.zeros((0, 2), np.float32))
-        matches = {(a, b): assign_matches(*raw[(a, b)], refs.get(a, empty), refs.get(b, empty), conf["max_error"])
-                   for a, b in order}
-    return features, matches

@@ -2,9 +2,8 @@
 
 Importing this module requires numba (the kernels' modules are imported lazily and fall back to PyTorch).
 
-Items are split over Python threads running the nogil kernel rather than numba's ``parallel=True``: numba's
-'omp' threading layer (the one picked here, without TBB) made the PyTorch ops that follow a kernel call
-20-50x slower for seconds on a 2-core machine (its worker kept burning a core alongside every torch op),
+Items are split over Python threads running the nogil kernel rather than numba's ``parallel=True``: the
+workers of numba's 'omp' threading layer (without TBB) keep spinning and starve the PyTorch ops that follow,
 and its 'workqueue' layer aborts the process on concurrent calls from several threads.
 """
 

@@ -20,7 +20,7 @@ MIN_DECAY_EXPONENT = np.float32(-40.0)  # as scan.MIN_DECAY_EXPONENT: avoids den
 
 
 # fastmath "contract" only lets LLVM fuse a * b + c into FMAs (no reassociation, so results stay
-# deterministic); it made the kernels ~1.3x faster and the exp reduction slightly more accurate.
+# deterministic); faster kernels, and a slightly more accurate exp reduction.
 _FLAGS = {"contract"}
 LANES = 16  # channels per vector block in ``scan_lanes`` (two AVX2 / one AVX-512 register of float32)
 
@@ -29,7 +29,7 @@ LANES = 16  # channels per vector block in ``scan_lanes`` (two AVX2 / one AVX-51
 def expf(x):
     """float32 exp (Cephes expf, ~1 ulp) written branch-free so that LLVM vectorises the loop around it.
 
-    numba has no vector exp without Intel SVML, and a scalar libm call per (b, d, t, s) costs ~2x the whole
+    numba has no vector exp without Intel SVML, and a scalar libm call per (b, d, t, s) would dominate the
     kernel. exp(x) = 2**k * p(r) with k = round(x / ln2), r = x - k ln2 (two-constant Cody-Waite reduction).
     Every step stays in float32 (``np.floor``, not ``math.floor``, which returns an integer and drags the
     polynomial into float64 at half the vector width).
@@ -91,8 +91,8 @@ def scan_lanes(u, dt, A, Bt, Ct, D, out, hs, r0, r1):
 
     u, dt, out: (b, l, d) float32 C-contiguous with d a multiple of LANES; A: (d, n); Bt, Ct: (b, l, n);
     D: (d,). Per step the n states of LANES channels are LANES-wide vector FMAs with no horizontal sum
-    (the state-vectorised kernel reduces 16 products to one output per step); ~10-15% faster than
-    ``scan_rows`` with 256-bit vectors (measured at B=2, D=128, L=4800).
+    (the state-vectorised kernel reduces 16 products to one output per step), hence faster than
+    ``scan_rows``.
     hs: (b, l, n, d) float32 receives every state (hs[b, t, s, c] = h_t[c, s]) for the training backward;
     pass a (b, 0, n, d) array to keep none.
     """

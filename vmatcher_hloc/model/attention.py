@@ -1,4 +1,4 @@
-"""Downsampled multi-head attention (spec §5.7) with 1-D rotary embedding on self-attention (§10.3).
+"""Downsampled multi-head attention with 1-D rotary embedding on self-attention.
 
 Each image's token grid is bilinearly resized to 1/``down_scale`` (i.e. 1/32 of the image), attended
 (self: within the image; cross: to the other image), projected and resized back to the exact grid.

@@ -1,20 +1,15 @@
-"""Pre-norm residual blocks (spec §5.3) and the RMSNorm they use (§10.2)."""
+"""Pre-norm residual blocks and the RMSNorm they use."""
 
 from __future__ import annotations
 
-import logging
-
-import numpy as np
 import torch
 from torch import nn
 
 from ..config import VMatcherConfig
 from .attention import DownsampledAttention
-from .common import GridSize, OptionalKernels, map_pair, map_pair_grid, numpy_rows
+from .common import GridSize, map_pair, map_pair_grid
 from .mamba import MambaVisionMixer
 from .mlp import GatedMLP
-
-logger = logging.getLogger(__name__)
 
 
 class RMSNorm(nn.Module):
@@ -29,28 +24,6 @@ class RMSNorm(nn.Module):
         xf = x.float()
         y = xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + self.eps) * self.weight.float()
         return y.to(out_dtype or x.dtype)
-
-
-_NUMBA = OptionalKernels(f"{__package__}._blocks_numba", "fused add + RMSNorm", "plain PyTorch ops", logger)
-
-
-def use_fused_add_norm(x: torch.Tensor, residual: torch.Tensor) -> bool:
-    """The bf16 inference case: bf16 mixer output, fp32 residual stream, on the CPU, no autograd."""
-    return (not torch.is_grad_enabled() and x.device.type == "cpu" and x.dtype == torch.bfloat16
-            and residual.dtype == torch.float32 and x.is_contiguous() and residual.is_contiguous()
-            and x.shape == residual.shape and _NUMBA.get() is not None)
-
-
-def fused_add_rms_norm(x: torch.Tensor, residual: torch.Tensor, weight: torch.Tensor,
-                       eps: float) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """(RMSNorm(x + residual) in bf16, x + residual in fp32) in one pass over the rows (the residual add,
-    the fp32 norm and the bf16 rounding each cost a pass over the (B, L, 256) stream otherwise)."""
-    out_residual = torch.empty(x.shape, dtype=torch.float32)
-    out = torch.empty(x.shape, dtype=torch.bfloat16)
-    if not _NUMBA.run("add_rms_norm", numpy_rows(x), numpy_rows(residual), weight.detach().float().numpy(),
-                      np.float32(eps), numpy_rows(out_residual), numpy_rows(out), torch.get_num_threads()):
-        return None  # the kernel failed (warned once): the caller takes the plain ops
-    return out, out_residual
 
 
 def row_to_column_major(tokens: torch.Tensor, hw: GridSize) -> torch.Tensor:
@@ -97,10 +70,6 @@ class Block(nn.Module):
         return y0, y1, r0, r1
 
     def _prenorm(self, x: torch.Tensor, residual: torch.Tensor | None):
-        if residual is not None and use_fused_add_norm(x, residual):
-            fused = fused_add_rms_norm(x, residual, self.norm.weight, self.norm.eps)
-            if fused is not None:
-                return fused
         residual = x if residual is None else x + residual
         if self.residual_in_fp32:
             residual = residual.float()

@@ -1,8 +1,7 @@
-"""Coarse matching (spec §5.9, identical to ELoFTR): dual-softmax or logits, threshold, border, mutual NN."""
+"""Coarse matching (as ELoFTR): dual-softmax or logits, threshold, border, mutual NN."""
 
 from __future__ import annotations
 
-import logging
 import math
 from contextlib import nullcontext
 
@@ -10,10 +9,7 @@ import torch
 from torch import nn
 
 from ..config import CoarseMatchingConfig
-from .common import GridSize, OptionalKernels, numpy_rows
-
-logger = logging.getLogger(__name__)
-_NUMBA = OptionalKernels(f"{__package__}._coarse_numba", "coarse-selection kernels", "the PyTorch path", logger)
+from .common import GridSize
 
 
 def border_mask(hw: GridSize, border: int, device: torch.device) -> torch.Tensor:
@@ -32,8 +28,8 @@ def cell_coordinates(ids: torch.Tensor, hw: GridSize, scale: float | torch.Tenso
     return torch.stack([ids % hw[1], torch.div(ids, hw[1], rounding_mode="floor")], dim=1) * scale
 
 
-# exp(x - max) is evaluated with x - max clamped here: below it exp underflows to subnormals, which made
-# torch's CPU exp 15-20x slower (most logits of a row lie far below its maximum). The clamped terms are
+# exp(x - max) is evaluated with x - max clamped here: below it exp underflows to subnormals, which torch's
+# CPU exp computes many times slower (most logits of a row lie far below its maximum). The clamped terms are
 # < 1.7e-38 next to the maximum's exp(0) = 1, so the sums (and logsumexps) come out the same.
 EXP_FLOOR = -87.0
 # full mode at thresholds from here on selects in one pass over the logits (CoarseMatching._select_full_one_pass)
@@ -46,7 +42,7 @@ def _exp_shifted(x: torch.Tensor, top: torch.Tensor) -> torch.Tensor:
 
 
 def _logsumexp_rows(x: torch.Tensor) -> torch.Tensor:
-    """logsumexp over dim 1 of a 2-D block (torch.logsumexp is several times slower on the CPU)."""
+    """logsumexp over dim 1 of a 2-D block (faster than torch.logsumexp on the CPU)."""
     top = x.max(1, keepdim=True).values
     return _exp_shifted(x, top).sum(1).log() + top[:, 0]
 
@@ -70,42 +66,6 @@ class _OnlineLogSumExp:
 
     def result(self) -> torch.Tensor:
         return self.sum.log() + self.max
-
-
-def _kernels_usable(t: torch.Tensor) -> bool:
-    """Whether the numba selection kernels apply (CPU inference with numba importable)."""
-    return t.device.type == "cpu" and not torch.is_grad_enabled() and _NUMBA.get() is not None
-
-
-class _BlockStatsKernels:
-    """The numba side of the one-pass full selection for one pair: row logsumexps and candidates per block
-    of float32 logits, column logsumexps over all blocks."""
-
-    def __init__(self, width: int, log_floor: float):
-        self.log_floor = log_floor
-        self.cap = int(math.exp(-log_floor)) + 2  # row probabilities >= exp(log_floor) sum to at most 1
-        self.col_max = torch.full((width,), -math.inf)
-        self.col_sum = torch.zeros(width)
-        self.block_max = torch.empty(width)
-
-    def block(self, sim: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
-        """(i, j, row_lse) of one (R, S) block, i and j in (i, j) order; None where the kernels fail."""
-        sim = sim.float().contiguous()
-        row_lse = torch.empty(len(sim))
-        cand_j = torch.empty(len(sim), self.cap, dtype=torch.long)
-        count = torch.empty(len(sim), dtype=torch.long)
-        if not _NUMBA.run("block_stats", numpy_rows(sim), self.log_floor, row_lse.numpy(), cand_j.numpy(),
-                          count.numpy(), self.col_max.numpy(), self.col_sum.numpy(), self.block_max.numpy(),
-                          torch.get_num_threads()):
-            return None
-        if int(count.max()) > self.cap:  # more candidates than probabilities allow: only through NaN logits
-            _NUMBA.disable(f"a row has {int(count.max())} > {self.cap} candidates")
-            return None
-        keep = torch.arange(self.cap)[None, :] < count[:, None]
-        return keep.nonzero()[:, 0], cand_j[keep], row_lse
-
-    def col_lse(self) -> torch.Tensor:
-        return self.col_sum.log() + self.col_max
 
 
 class CoarseMatching(nn.Module):
@@ -200,28 +160,17 @@ class CoarseMatching(nn.Module):
                 return 2 * sim - row_lse[k][:, None]
 
             # results of pass 1 go into buffers allocated once: small tensors allocated between the large
-            # blocks fragment the heap (measured: +0.7 GB peak RSS at 1184 px in some runs)
+            # blocks fragment the heap (a higher peak memory)
             col_max = None
             row_top, row_arg = None, torch.empty(length, dtype=torch.long, device=feat0.device)
-            opt_kernels = not full and _kernels_usable(f0)
-            if opt_kernels:  # float32 buffers: bf16 logits compare like their float32 copies
-                col_max, row_top = torch.full((f1.shape[1],), -math.inf), torch.empty(length)
             for k, start in enumerate(starts):  # pass 1
                 value = block(k)
-                if opt_kernels:  # Opt: first row maxima and running column maxima in one kernel call each
-                    top, arg = row_top[start:start + rows], row_arg[start:start + rows]
-                    if not _NUMBA.run("block_maxima", numpy_rows(value.contiguous()), top.numpy(), arg.numpy(),
-                                      col_max.numpy(), torch.get_num_threads()):
-                        torch.maximum(col_max, value.amax(0).float(), out=col_max)
-                        block_top, block_arg = value.max(1)
-                        top.copy_(block_top)
-                        arg.copy_(block_arg)
-                elif col_max is None:
+                if col_max is None:
                     col_max = value.amax(0)
                     row_top = value.new_empty(length)
                 else:
                     torch.maximum(col_max, value.amax(0), out=col_max)
-                if not full and not opt_kernels:  # Opt: the row maxima (and their first positions) are final
+                if not full:  # Opt: the row maxima (and their first positions) are final
                     torch.max(value, 1, out=(row_top[start:start + rows], row_arg[start:start + rows]))
                 if cache:
                     blocks.append(value)
@@ -281,23 +230,16 @@ class CoarseMatching(nn.Module):
         2 sim - lse_S - lse_L of the two-pass path.
         """
         log_floor = math.log(self.cfg.thr) - 1e-3
-        kernels = _BlockStatsKernels(f1.shape[1], log_floor) if _kernels_usable(f0) else None
         col_lse = _OnlineLogSumExp()
         found: list[tuple[torch.Tensor, ...]] = []
         for start in range(0, f0.shape[1], self.chunk_rows):
             sim = self._product(f0[:, start:start + self.chunk_rows], f1)[0]
-            if kernels is not None:
-                stats = kernels.block(sim)
-                if stats is None:  # a kernel failed and is disabled now: the pair again, on the PyTorch path
-                    return self._select_full_one_pass(f0, f1, valid0, valid1)
-                i, j, row_lse = stats
-            else:
-                col_lse.update(sim)
-                row_lse = _logsumexp_rows(sim)
-                i, j = (sim >= (row_lse + log_floor)[:, None]).nonzero(as_tuple=True)  # in (i, j) order
+            col_lse.update(sim)
+            row_lse = _logsumexp_rows(sim)
+            i, j = (sim >= (row_lse + log_floor)[:, None]).nonzero(as_tuple=True)  # in (i, j) order
             found.append((i + start, j, sim[i, j], row_lse[i]))
         i, j, sim, row_lse = (torch.cat(parts) for parts in zip(*found))
-        col_norm = (kernels.col_lse() if kernels is not None else col_lse.result())[j]
+        col_norm = col_lse.result()[j]
         score = (2 * sim - row_lse) - col_norm
         row_top, col_top = (score.new_full((n,), -math.inf).scatter_reduce_(0, ids, score, "amax")
                             for n, ids in ((f0.shape[1], i), (f1.shape[1], j)))

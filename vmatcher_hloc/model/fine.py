@@ -1,9 +1,7 @@
-"""Fine stage (spec §5.10, §5.11; identical to ELoFTR): FPN-style fine features, window extraction and
+"""Fine stage (as ELoFTR): FPN-style fine features, window extraction and
 two-stage refinement (pixel-level dual softmax, then a 3x3 soft-argmax on image 1 only)."""
 
 from __future__ import annotations
-
-import logging
 
 import torch
 import torch.nn.functional as F
@@ -11,9 +9,8 @@ from torch import nn
 
 from ..config import FineMatchingConfig
 from .backbone import fuse_conv_bn
-from .common import GridSize, OptionalKernels, conv_act, conv_add, conv_float_output, numpy_rows, tokens_to_map
-
-logger = logging.getLogger(__name__)
+from . import kernels
+from .common import GridSize, numpy_rows, tokens_to_map
 
 
 def conv1x1(cin: int, cout: int) -> nn.Conv2d:
@@ -46,9 +43,6 @@ def gather_windows(feature_map: torch.Tensor, b_ids: torch.Tensor, cell_ids: tor
     return windows.reshape(len(cell_ids), size * size, -1)
 
 
-_NUMBA = OptionalKernels(f"{__package__}._fine_numba", "fine-stage kernels", "the PyTorch path", logger)
-
-
 def _source_pixels(first: torch.Tensor, size: int, length: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Bilinear up2 (align_corners=False) source indices and weights, (M, size, 2) each, for the
     full-resolution pixels first + 0..size-1 of a map whose half-resolution length is ``length``; pixels
@@ -66,21 +60,19 @@ def _source_pixels(first: torch.Tensor, size: int, length: int) -> tuple[torch.T
 
 def _windows_kernel(half: torch.Tensor, b_ids: torch.Tensor, cells: torch.Tensor, size: int, stride: int,
                     pad: int) -> torch.Tensor | None:
-    """:func:`upsampled_windows` by a numba kernel (bf16 or float32 CPU inference), or None where none applies.
+    """:func:`upsampled_windows` by the "fine" backend (bf16 or float32), or None where it does not apply.
 
-    bf16: bit for bit torch's up2; float32: within 1-2 ulp of it (torch's vectorised sum order differs).
-    The PyTorch path gathers the patches as one (1, M * C, 6, 6) image, whose up2 is slow in float32
-    (~190 ms per image at 640x480 here), plus two copies of the windows."""
-    if (half.dtype not in (torch.bfloat16, torch.float32) or half.device.type != "cpu" or torch.is_grad_enabled()
-            or not _NUMBA.get()):
+    bf16: bit for bit torch's up2; float32: within 1-2 ulp of it (torch's vectorised sum order differs)."""
+    if half.dtype not in (torch.bfloat16, torch.float32) or kernels.applies("fine", half) is None:
         return None
     _, channels, height, width = half.shape
     rows, row_w = _source_pixels(cells[0] * stride - pad, size, height)
     cols, col_w = _source_pixels(cells[1] * stride - pad, size, width)
     nhwc = half.permute(0, 2, 3, 1).contiguous()  # a view for a channels-last map
     out = torch.empty(len(b_ids), size, size, channels, dtype=half.dtype)
-    if not _NUMBA.run("windows", numpy_rows(nhwc).reshape(nhwc.shape), b_ids.numpy(), rows.numpy(), row_w.numpy(),
-                      cols.numpy(), col_w.numpy(), numpy_rows(out).reshape(out.shape), torch.get_num_threads()):
+    if not kernels.run("fine", "windows", numpy_rows(nhwc).reshape(nhwc.shape), b_ids.numpy(), rows.numpy(),
+                       row_w.numpy(), cols.numpy(), col_w.numpy(), numpy_rows(out).reshape(out.shape),
+                       torch.get_num_threads()):
         return None
     return out.reshape(len(b_ids), size * size, channels)
 
@@ -123,14 +115,23 @@ def upsampled_windows(half: torch.Tensor, b_ids: torch.Tensor, cell_ids: torch.T
     return windows.reshape(m, size * size, channels)
 
 
+def conv_float_output(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
+    """``conv(x)``; where CPU autocast (or ``x``) is bf16 / fp16, the float32 conv of the operands rounded to
+    that dtype, whose result is not rounded (the fine features' rounding moves stage-1 argmaxes)."""
+    low = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
+    if x.device.type != "cpu" or low not in (torch.bfloat16, torch.float16) or conv.padding_mode != "zeros":
+        return conv(x)
+    with torch.autocast("cpu", enabled=False):
+        bias = None if conv.bias is None else conv.bias.to(low).float()
+        return F.conv2d(x.to(low).float(), conv.weight.to(low).float(), bias, conv.stride, conv.padding,
+                        conv.dilation, conv.groups)
+
+
 def conv_bn_leaky_conv(seq: nn.Sequential, x: torch.Tensor, float_output: bool = False) -> torch.Tensor:
-    """``layer*_outconv2``: conv3x3 -> BN -> LeakyReLU -> conv3x3 (the BN folded into the first conv and
-    the activation fused with it after :meth:`FinePreprocess.fuse`). ``float_output``: the last conv's
-    result in float32 at bf16 CPU inference (:func:`conv_float_output`)."""
-    if isinstance(seq[1], nn.Identity):
-        hidden = conv_act(seq[0], x, "leaky_relu", seq[2].negative_slope)
-        return conv_float_output(seq[3], hidden) if float_output else seq[3](hidden)
-    return seq(x)
+    """``layer*_outconv2``: conv3x3 -> BN (Identity after :meth:`FinePreprocess.fuse`) -> LeakyReLU -> conv3x3;
+    ``float_output``: the last conv by :func:`conv_float_output`."""
+    hidden = seq[2](seq[1](seq[0](x)))
+    return conv_float_output(seq[3], hidden) if float_output else seq[3](hidden)
 
 
 class FinePreprocess(nn.Module):
@@ -152,10 +153,9 @@ class FinePreprocess(nn.Module):
     def half_map(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor) -> torch.Tensor:
         """The fine map before its last up2: (B, 64, H/2, W/2)."""
         c = _up2(self.layer3_outconv(feat_c))
-        x2 = _up2(conv_bn_leaky_conv(self.layer2_outconv2, conv_add(self.layer2_outconv, feats_x2, c)))
-        # the fine features in float32 under bf16 inference: their bf16 rounding alone moved 1 in 13 stage-1
-        # pixels (fp32 matches reproduced within 1 px: 94.5% -> 95.6%, shipped weights, Opt, 640x480)
-        return conv_bn_leaky_conv(self.layer1_outconv2, conv_add(self.layer1_outconv, feats_x1, x2), float_output=True)
+        x2 = _up2(conv_bn_leaky_conv(self.layer2_outconv2, self.layer2_outconv(feats_x2) + c))
+        # the fine features in float32 under bf16 autocast: their bf16 rounding moves stage-1 pixels
+        return conv_bn_leaky_conv(self.layer1_outconv2, self.layer1_outconv(feats_x1) + x2, float_output=True)
 
     def fine_map(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor) -> torch.Tensor:
         """The full-resolution fine map (B, 64, H, W) (the windows are taken without building it)."""
@@ -170,9 +170,8 @@ class FinePreprocess(nn.Module):
         if len(b_ids) == 0:
             empty = feat_c0.new_empty(0, w * w, channels)
             return empty, empty.clone()
-        # one image at a time, not map_pair's batch: the batched half-resolution maps (39 MB at 640x480)
-        # exceed glibc's 32 MB mmap threshold and come back as fresh, page-faulting memory in every call
-        # (measured: ~3% of the whole forward, and less kernel time)
+        # one image at a time, not map_pair's batch: the batched half-resolution maps exceed glibc's mmap
+        # threshold and come back as fresh, page-faulting memory in every call
         half0, half1 = (self.half_map(tokens_to_map(feat_c, hw_c), x2, x1) for feat_c, hw_c, x2, x1
                         in ((feat_c0, hw0_c, feats_x2[0], feats_x1[0]), (feat_c1, hw1_c, feats_x2[1], feats_x1[1])))
         stride = 2 * half0.shape[2] // hw0_c[0]
@@ -267,7 +266,7 @@ class FineMatching(nn.Module):
         run in fp32 even under bf16 autocast: bf16-rounded pixel similarities flip many stage-1 argmaxes,
         and these products are a small part of the forward."""
         d = self.cfg.local_regress_slicedim
-        kernel = win0.device.type == "cpu" and _NUMBA.get() is not None  # CPU inference: the numba stage 1
+        kernel = kernels.applies("fine", win0, win1) is not None
         with torch.autocast(win0.device.type, enabled=False):
             idx = torch.cat([self._stage1_argmax(win0[k:k + self.block].float(), win1[k:k + self.block].float(),
                                                  kernel) for k in range(0, len(win0), self.block)])
@@ -278,12 +277,12 @@ class FineMatching(nn.Module):
 
     def _stage1_argmax(self, f0: torch.Tensor, f1: torch.Tensor, kernel: bool) -> torch.Tensor:
         """argmax of the flattened ``conf_matrix_f`` of one block; with ``kernel`` the dual softmax and
-        the argmax run in one numba pass over the similarities (no (m, 64, 100) softmax temporaries)."""
+        the argmax run in one pass of the "fine" backend over the similarities (no softmax temporaries)."""
         if kernel:
             c, d = f0.shape[-1], self.cfg.local_regress_slicedim
             sim = torch.bmm(f0[..., :-d], f1[..., :-d].transpose(1, 2))  # the 1/sqrt(C)^2 goes to the kernel
             idx = torch.empty(len(f0), dtype=torch.long)
-            if _NUMBA.run("dual_softmax_argmax", sim.numpy(), 1.0 / c, self.cfg.fine_window_size, idx.numpy(),
+            if kernels.run("fine", "dual_softmax_argmax", sim.numpy(), 1.0 / c, self.cfg.fine_window_size, idx.numpy(),
                           torch.get_num_threads()):
                 return idx
         return self._conf_f(f0, f1).flatten(1).argmax(1)

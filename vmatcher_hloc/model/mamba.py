@@ -1,4 +1,4 @@
-"""MambaVision mixer (spec §5.4, §5.5): selective scan on one half of the channels, concat with the other.
+"""MambaVision mixer: selective scan on one half of the channels, concat with the other.
 
 The same module serves ``mamba_v`` (row-major tokens) and ``mamba_v_s`` (the Block hands it column-major
 tokens). ``bidirectional=True`` adds a second scan over the reversed sequence with its own ``*_b`` weights.
@@ -13,23 +13,17 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import MambaConfig
-from .common import GridSize, _fused_dtype, map_pair
+from .common import GridSize, map_pair
 from .scan import selective_scan
 
 
 def depthwise_conv_silu(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """SiLU(depthwise 'same' conv1d) of time-major (B, L, C) tokens with a (C, 1, k) weight, no bias ->
-    (B, L, C). At CPU inference one oneDNN kernel (conv with the SiLU post-op) that reads and writes the
-    tokens in place of a channels-last (B, C, 1, L) image, so nothing is transposed."""
-    dtype = _fused_dtype(x)
-    if dtype is not None:
-        image = x.to(dtype).transpose(1, 2).unsqueeze(2)  # (B, C, 1, L), channels-last strides
-        out = torch.ops.mkldnn._convolution_pointwise(
-            image, weight.to(dtype).unsqueeze(2), None, [0, weight.shape[-1] // 2], [1, 1], [1, 1],
-            weight.shape[0], "swish", [], "")
-        return out.squeeze(2).transpose(1, 2)
-    y = F.conv1d(x.transpose(1, 2), weight, padding=weight.shape[-1] // 2, groups=weight.shape[0])
-    return F.silu(y).transpose(1, 2)
+    (B, L, C). Run as a conv2d on the tokens seen as a channels-last (B, C, 1, L) image, whose result is
+    time-major again: nothing is transposed."""
+    image = x.transpose(1, 2).unsqueeze(2)  # (B, C, 1, L), channels-last strides
+    out = F.conv2d(image, weight.unsqueeze(2), padding=(0, weight.shape[-1] // 2), groups=weight.shape[0])
+    return F.silu(out).squeeze(2).transpose(1, 2)
 
 
 class MambaVisionMixer(nn.Module):

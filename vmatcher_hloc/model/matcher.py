@@ -1,7 +1,7 @@
 """VMatcher: VGG backbone -> hybrid Mamba/attention stack on 1/8 tokens -> coarse matching -> fine refinement.
 
-Parameter names equal the official state_dict (spec Appendix A), so official checkpoints load with
-``strict=True``. ``forward`` returns the reference output keys of spec §5.12.
+Parameter names equal the official state_dict, so official checkpoints load with ``strict=True``.
+``forward`` returns the reference implementation's output keys.
 """
 
 from __future__ import annotations
@@ -108,13 +108,15 @@ class VMatcher(nn.Module):
         return win0, win1
 
     def forward(self, image0: torch.Tensor, image1: torch.Tensor, scale0: torch.Tensor | None = None,
-                scale1: torch.Tensor | None = None, return_conf_matrix: bool = True) -> dict:
+                scale1: torch.Tensor | None = None, return_conf_matrix: bool = True,
+                return_fine_matrices: bool = False) -> dict:
         """Match a batch of image pairs (B, 1, H, W) in [0, 1]; H, W multiples of 8 (sizes may differ).
 
         ``scale0``/``scale1`` (B, 2) map keypoints to original pixels as upstream (x * scale).
         Final matches: ``mkpts0_f``, ``mkpts1_f`` (M, 2, x/y), ``mconf`` (M,), batch index ``m_bids``.
         ``return_conf_matrix=False`` skips the (B, L, S) ``conf_matrix`` (blockwise coarse matching, same
-        matches; what inference uses).
+        matches; what inference uses). ``return_fine_matrices=True`` adds the fine stage's ``conf_matrix_f``
+        and ``sim_matrix_ff`` (same matches).
         """
         data = self.encode(image0, image1)
         feat_c0, feat_c1 = data.pop("feat_c0"), data.pop("feat_c1")
@@ -128,7 +130,7 @@ class VMatcher(nn.Module):
         s0 = fine_scale * scale0[data["b_ids"]] if scale0 is not None else fine_scale
         s1 = fine_scale * scale1[data["b_ids"]] if scale1 is not None else fine_scale
         data.update(self.fine_matching(win0, win1, data["mkpts0_c"], data["mkpts1_c"], s0, s1,
-                                       return_matrices=self.training))
+                                       return_matrices=return_fine_matrices))
         data["W"] = self.config.fine.fine_window_size
         return data
 

@@ -1,4 +1,4 @@
-"""Gated MLP block mixer (spec §5.6): out = fc2(a * SiLU(g)) with [a, g] = fc1(x), no biases."""
+"""Gated MLP block mixer: out = fc2(a * SiLU(g)) with [a, g] = fc1(x), no biases."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .common import GridSize, linear_silu_gate, map_pair
+from .common import GridSize, map_pair, needs_grad
 
 
 class GatedMLP(nn.Module):
@@ -17,14 +17,12 @@ class GatedMLP(nn.Module):
         self.fc2 = nn.Linear(hidden, d_model, bias=False)
 
     def forward_single(self, x: torch.Tensor) -> torch.Tensor:
-        if (hidden := linear_silu_gate(self.fc1, x)) is not None:
-            return self.fc2(hidden)
-        # fc1 as its two row halves (contiguous weight views): the chunks of one (N, 2 * hidden) output
-        # would be strided, and silu / mul over them ~2x slower (fp32 MLP 80 -> 46 ms at 9600 tokens here)
+        # fc1 as its two row halves (contiguous weight views): silu / mul over the strided chunks of one
+        # (N, 2 * hidden) output are slower
         w_a, w_gate = self.fc1.weight.chunk(2, dim=0)
-        if torch.is_grad_enabled():
+        if needs_grad(x, w_a):
             return self.fc2(F.linear(x, w_a) * F.silu(F.linear(x, w_gate)))
-        hidden = F.silu(F.linear(x, w_gate), inplace=True)
+        hidden = F.silu(F.linear(x, w_gate), inplace=True)  # no autograd graph: in place
         return self.fc2(hidden.mul_(F.linear(x, w_a)))
 
     def forward(self, x0: torch.Tensor, x1: torch.Tensor, hw0: GridSize, hw1: GridSize):

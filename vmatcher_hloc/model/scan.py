@@ -1,4 +1,4 @@
-"""Selective scan of the Mamba mixer (spec §5.4 step 7, §10.4), with interchangeable implementations.
+"""Selective scan of the Mamba mixer, with interchangeable implementations.
 
     Δ = softplus(delta + delta_bias);  h_t = exp(Δ_t A) h_{t-1} + Δ_t B_t u_t,  h_{-1} = 0;
     y_t = Σ_s C_t[s] h_t[:, s] + D u_t.
@@ -6,68 +6,49 @@
 All math runs in fp32 (fp64 when ``u`` is fp64, for gradcheck); y is returned in ``u.dtype``.
 
 Implementations (``impl``):
-- ``"cuda"``: mamba_ssm's CUDA kernel (``selective_scan_fn``) for CUDA tensors, when importable.
-- ``"numba"``: compiled CPU loop kernels, split over ``torch.get_num_threads()`` threads; with autograd
-  (fp32, channels a multiple of 16) a forward that keeps the states and a hand-written backward kernel.
+- ``"cuda"``: mamba_ssm's CUDA kernel (``selective_scan_fn``, backend "scan_cuda") for CUDA tensors.
+- ``"numba"``: compiled CPU loop kernels (backend "scan"), split over ``torch.get_num_threads()`` threads;
+  with autograd (fp32, channels a multiple of 16) a forward that keeps the states and a hand-written
+  backward kernel.
 - ``"chunked"``: pure PyTorch, differentiable (hand-written backward), stable for any decay. The sequence is
   cut into ~sqrt(l) chunks; the recurrence runs step by step inside all chunks at once (vectorised over
   chunks), and chunk-end states are chained. Only decay factors exp(Δ A) <= 1 (A <= 0) and their products
   are formed, so nothing can overflow, unlike the cumsum closed form exp(S_t) Σ exp(-S_s) x_s, whose exp(-S)
   overflows on large decays unless the chunks shrink; precision is that of the sequential loop.
 - ``"ref"``: the plain sequential loop (mamba's ``selective_scan_ref`` semantics), for tests.
-- ``"auto"``: cuda when possible; else numba (with or without autograd, where it applies); else chunked.
+- ``"auto"``: cuda, else numba, where their backend applies (:mod:`.kernels`); else chunked.
+
+The backends follow the switch of :mod:`.kernels`: with ``kernels.mode() == "torch"``, ``"auto"`` is the
+chunked scan and asking for ``"cuda"`` or ``"numba"`` is an error.
 """
 
 from __future__ import annotations
 
-import logging
 import math
-from typing import Callable, Optional
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
-from .common import OptionalKernels
+from . import kernels
+from .common import needs_grad
 
 Tensor = torch.Tensor
 IMPLS = ("auto", "cuda", "numba", "chunked", "ref")
 
-logger = logging.getLogger(__name__)
 
-_state: dict = {"mamba": None, "mamba_failed": False, "warned": set()}
-_NUMBA = OptionalKernels(f"{__package__}._scan_numba", "selective scan", "the slower PyTorch 'chunked' scan",
-                         logger)
-
-
-def _warn_once(key: str, msg: str) -> None:
-    if key not in _state["warned"]:
-        _state["warned"].add(key)
-        logger.warning(msg)
-
-
-def _mamba_fn() -> Optional[Callable]:
-    """mamba_ssm's ``selective_scan_fn`` or None (import attempted once)."""
-    if _state["mamba"] is None and not _state["mamba_failed"]:
-        try:
-            from mamba_ssm.ops.selective_scan_interface import selective_scan_fn
-        except Exception:  # ImportError, or a broken CUDA extension raising at import
-            _state["mamba_failed"] = True
-        else:
-            _state["mamba"] = selective_scan_fn
-    return _state["mamba"]
+def _mamba_fn() -> Callable | None:
+    """mamba_ssm's ``selective_scan_fn`` or None."""
+    return getattr(kernels.module("scan_cuda"), "selective_scan_fn", None)
 
 
 def _is_cuda(t: Tensor) -> bool:
     return t.is_cuda
 
 
-def _needs_grad(*tensors: Optional[Tensor]) -> bool:
-    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
-
-
-def _check_shapes(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Optional[Tensor],
-                  delta_bias: Optional[Tensor]) -> None:
+def _check_shapes(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Tensor | None,
+                  delta_bias: Tensor | None) -> None:
     if u.dim() != 3:
         raise ValueError(f"selective_scan: u must be (batch, d, l), got shape {tuple(u.shape)}")
     b, d, l = u.shape
@@ -87,7 +68,7 @@ def _compute_dtype(u: Tensor) -> torch.dtype:
     return torch.float64 if u.dtype == torch.float64 else torch.float32
 
 
-def _delta(delta: Tensor, delta_bias: Optional[Tensor], delta_softplus: bool, dtype: torch.dtype,
+def _delta(delta: Tensor, delta_bias: Tensor | None, delta_softplus: bool, dtype: torch.dtype,
            channel_dim: int = -2) -> Tensor:
     dt = delta.to(dtype)
     if delta_bias is not None:
@@ -95,8 +76,8 @@ def _delta(delta: Tensor, delta_bias: Optional[Tensor], delta_softplus: bool, dt
     return F.softplus(dt) if delta_softplus else dt  # threshold 20, as mamba's kernel
 
 
-def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Optional[Tensor],
-                   delta_bias: Optional[Tensor] = None, delta_softplus: bool = True,
+def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Tensor | None,
+                   delta_bias: Tensor | None = None, delta_softplus: bool = True,
                    impl: str = "auto") -> Tensor:
     """Selective scan with variable B/C (shared across channels).
 
@@ -106,24 +87,25 @@ def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D:
     if impl not in IMPLS:
         raise ValueError(f"selective_scan: unknown impl {impl!r}, expected one of {IMPLS}")
     _check_shapes(u, delta, A, B, C, D, delta_bias)
+    if impl in ("cuda", "numba") and kernels.mode() == "torch":
+        raise ValueError(f"selective_scan: impl={impl!r} while the kernels switch is 'torch' (PyTorch only)")
     args = (u, delta, A, B, C, D, delta_bias, delta_softplus)
-    grad = _needs_grad(u, delta, A, B, C, D, delta_bias)
+    grad = needs_grad(u, delta, A, B, C, D, delta_bias)
     cuda = _is_cuda(u)
     if impl == "auto":
-        if cuda and _mamba_fn() is not None:
-            impl = "cuda"
-        elif cuda or (grad and not _numba_grad_applies(u)):
-            impl = "chunked"
+        if cuda:
+            impl = "cuda" if _mamba_fn() is not None else "chunked"
+        elif (not grad or _numba_grad_applies(u)) and kernels.applies("scan", u, delta, A, B, C) is not None:
+            impl = "numba"
         else:
-            impl = "numba" if _NUMBA.get() is not None else "chunked"
+            impl = "chunked"
     if impl == "cuda":
         if not cuda:
             raise ValueError("selective_scan: impl='cuda' needs CUDA tensors")
         fn = _mamba_fn()
         if fn is not None:
             return _scan_cuda(fn, *args)
-        _warn_once("mamba", "selective scan: mamba_ssm is not importable; using the PyTorch 'chunked' scan")
-        impl = "chunked"
+        impl = "chunked"  # not importable: warned once by kernels.module
     if impl == "numba":
         if cuda or (grad and not _numba_grad_applies(u)):
             raise ValueError("selective_scan: impl='numba' runs on CPU, with autograd only for fp32/bf16 inputs "
@@ -137,8 +119,8 @@ def selective_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D:
     return selective_scan_chunked(*args)
 
 
-def selective_scan_ref(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Optional[Tensor],
-                       delta_bias: Optional[Tensor] = None, delta_softplus: bool = True) -> Tensor:
+def selective_scan_ref(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Tensor | None,
+                       delta_bias: Tensor | None = None, delta_softplus: bool = True) -> Tensor:
     """Plain sequential loop over l (mamba's ``selective_scan_ref`` semantics): the test reference."""
     dtype = _compute_dtype(u)
     dt = _delta(delta, delta_bias, delta_softplus, dtype)
@@ -184,9 +166,9 @@ def _time_major_inputs(u, delta, A, B, C, delta_bias, delta_softplus) -> tuple[T
             B.to(f32).transpose(1, 2).contiguous(), C.to(f32).transpose(1, 2).contiguous())
 
 
-def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Optional[Tensor]:
+def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Tensor | None:
     """numba kernel; None when numba is unavailable or fails (warned once, then never retried)."""
-    mod = _NUMBA.get()
+    mod = kernels.module("scan")
     if mod is None:
         return None
     with torch.no_grad():
@@ -204,7 +186,7 @@ def _scan_numba(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Optional[Te
             Af = A.to(f32).contiguous()
         Df = D.to(f32).contiguous() if D is not None else uf.new_zeros(d)
         out = torch.empty(uf.shape, dtype=f32)
-        if not _NUMBA.run("scan", uf.numpy(), dt.numpy(), Af.numpy(), Bt.numpy(), Ct.numpy(), Df.numpy(),
+        if not kernels.run("scan", "scan", uf.numpy(), dt.numpy(), Af.numpy(), Bt.numpy(), Ct.numpy(), Df.numpy(),
                           out.numpy(), threads=torch.get_num_threads(), time_major=time_major):
             return None
         if time_major:
@@ -233,8 +215,11 @@ class _NumbaScan(torch.autograd.Function):
     def forward(ctx, dt: Tensor, u: Tensor, A: Tensor, Bt: Tensor, Ct: Tensor) -> Tensor:
         b, l, d = u.shape
         out, hs = torch.empty(b, l, d), torch.empty(b, l, A.shape[1], d)
-        if not _NUMBA.run("scan_with_states", *_arrays(u, dt, A, Bt, Ct, out, hs), torch.get_num_threads()):
+        mod = kernels.module("scan")
+        if not kernels.run("scan", "scan_with_states", *_arrays(u, dt, A, Bt, Ct, out, hs),
+                           torch.get_num_threads()):
             raise _KernelFailed
+        ctx.kernels = mod  # the module that ran the forward runs the backward
         ctx.save_for_backward(dt, u, A, Bt, Ct, hs)
         return out
 
@@ -246,19 +231,19 @@ class _NumbaScan(torch.autograd.Function):
         ddt, du, dB, dC = (torch.empty_like(t) for t in (dt, u, Bt, Ct))
         dA = torch.empty(u.shape[0], *A.shape)
         # the forward kernel compiled and ran, so a failure here is a bug to surface, not to fall back from
-        _NUMBA.get().scan_backward(*_arrays(u, dt, A, Bt, Ct, hs, gy, ddt, du, dA, dB, dC), torch.get_num_threads())
+        ctx.kernels.scan_backward(*_arrays(u, dt, A, Bt, Ct, hs, gy, ddt, du, dA, dB, dC), torch.get_num_threads())
         return ddt, du, dA.sum(0), dB, dC
 
 
 def _scan_numba_grad(u, delta, A, B, C, D, delta_bias, delta_softplus) -> Tensor:
     """Differentiable numba scan (CPU training): softplus, D and the layout changes are autograd ops, the
     recurrence and its backward are the kernels. The chunked scan where numba is unavailable or fails."""
-    if _NUMBA.get() is not None:
+    if kernels.module("scan") is not None:
         with torch.autocast(u.device.type, enabled=False):
             dt, uf, Af, Bt, Ct = _time_major_inputs(u, delta, A, B, C, delta_bias, delta_softplus)
             try:
                 y = _NumbaScan.apply(dt, uf, Af, Bt, Ct).transpose(1, 2)
-            except _KernelFailed:  # warned once by OptionalKernels, which stays disabled
+            except _KernelFailed:  # warned once by kernels.run; the backend stays disabled
                 y = None
             if y is not None:
                 if D is not None:
@@ -284,8 +269,8 @@ def _to_chunks(x: Tensor, T: int, nc: int) -> Tensor:
 
 # Decay exponents Δ·A are clamped at this value before exp (in the chunked and numba paths). A factor
 # exp(-40) = 4e-18 instead of a smaller one changes h by < 4e-18 |h_{t-1}|, far below fp32 resolution, and it
-# keeps the scan fast: torch.exp is ~100x slower on inputs below -87 (denormal/zero results) and products
-# with denormals are ~10x slower, which otherwise makes large decays (trained or random weights) crawl.
+# keeps the scan fast: torch.exp on inputs below -87 (denormal/zero results) and products with denormals
+# are far slower, which otherwise makes large decays (trained or random weights) crawl.
 MIN_DECAY_EXPONENT = -40.0
 
 
@@ -299,7 +284,7 @@ class _ChunkedScan(torch.autograd.Function):
     """y_t = Σ_n C_t h_t on chunk-laid-out inputs: dt, u (T, b, nc, d); A (d, n); B, C (T, b, nc, n).
 
     Step t of all nc chunks is one (b, nc, d, n) slab that stays in cache; the (T, b, nc, d, n) decay and
-    input tensors are never materialised (fresh 80 MB tensors cost more in page faults than the math).
+    input tensors are never materialised (fresh tensors that large cost more in page faults than the math).
     Forward: (1) run every chunk from a zero state to get its end state, (2) chain the chunk-end states
     with the chunk decays P = exp(A Σ Δ), (3) rerun every chunk from its true initial state, emitting y.
     Backward runs the same scheme backwards on the adjoint g_t = dL/dh_t = C_t dy_t + a_{t+1} g_{t+1}.
@@ -312,7 +297,7 @@ class _ChunkedScan(torch.autograd.Function):
         dtu = dt * u
         Bx, Cx = B.unsqueeze(-2), C.unsqueeze(-1)
 
-        def step(h: Tensor, t: int, out: Optional[Tensor] = None) -> Tensor:  # h_t from h_{t-1}
+        def step(h: Tensor, t: int, out: Tensor | None = None) -> Tensor:  # h_t from h_{t-1}
             return torch.addcmul(dtu[t].unsqueeze(-1) * Bx[t], _decay(dt[t], A), h, out=out)
 
         H0 = dt.new_zeros(b, nc, d, A.shape[1])  # state entering each chunk
@@ -381,9 +366,9 @@ class _ChunkedScan(torch.autograd.Function):
         return ddt, du, dA, dB, dC
 
 
-def selective_scan_chunked(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Optional[Tensor],
-                           delta_bias: Optional[Tensor] = None, delta_softplus: bool = True,
-                           chunk: Optional[int] = None) -> Tensor:
+def selective_scan_chunked(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Tensor | None,
+                           delta_bias: Tensor | None = None, delta_softplus: bool = True,
+                           chunk: int | None = None) -> Tensor:
     """Differentiable PyTorch scan, finite and accurate for any decay (see the module docstring)."""
     b, d, l = u.shape
     dtype = _compute_dtype(u)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import shutil
+import time
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence, Union
 
@@ -153,12 +154,15 @@ def main(sfm_dir: Path, image_dir: Path, pairs: Path, features: Path, matches: P
          skip_geometric_verification: bool = False, min_match_score: Optional[float] = None,
          image_list: Optional[Sequence[str]] = None, image_options: Optional[Mapping[str, Any]] = None,
          mapper_options: Optional[Mapping[str, Any]] = None,
-         mapper: str = "incremental") -> Optional["pycolmap.Reconstruction"]:
+         mapper: str = "incremental", timings: Optional[dict[str, float]] = None) -> Optional["pycolmap.Reconstruction"]:
     """hloc's ``reconstruction.main``: database, import, verification, mapping; returns the largest model or None.
 
     ``image_options`` go to ``pycolmap.ImageReaderOptions`` (``camera_model``, ``camera_params``, ...),
-    ``mapper_options`` to the options class of ``mapper`` (see :data:`MAPPERS`).
+    ``mapper_options`` to the options class of ``mapper`` (see :data:`MAPPERS`). ``timings``, when given,
+    receives the seconds of each step (``database``, ``verification``, ``mapping``).
     """
+    timings = {} if timings is None else timings
+    clock = time.perf_counter()
     sfm_dir, image_dir = Path(sfm_dir), Path(image_dir)
     pairs, features, matches = Path(pairs), Path(features), Path(matches)
     _check_exists(features=features, pairs=pairs, matches=matches, image_dir=image_dir)
@@ -180,13 +184,18 @@ def main(sfm_dir: Path, image_dir: Path, pairs: Path, features: Path, matches: P
     with pycolmap.Database.open(database) as db:
         import_features(image_ids, db, features)
         written = import_matches(image_ids, db, pairs, matches, min_match_score, skip_geometric_verification)
+    timings["database"] = time.perf_counter() - clock
+    clock = time.perf_counter()
     if not skip_geometric_verification and written:
         colmap_pairs = write_colmap_pairs(written, sfm_dir / "pairs-colmap.txt")
         try:
             estimation_and_geometric_verification(database, colmap_pairs, verbose)
         finally:
             colmap_pairs.unlink()
+    timings["verification"] = time.perf_counter() - clock
+    clock = time.perf_counter()
     reconstruction = run_reconstruction(sfm_dir, database, image_dir, verbose, mapper_options, mapper)
+    timings["mapping"] = time.perf_counter() - clock
     if reconstruction is not None:
         logger.info("Reconstruction statistics:\n%s\n\tnum_input_images = %d", reconstruction.summary(),
                     len(image_ids))
