@@ -8,6 +8,7 @@ import pytest
 from vmatcher_hloc import load_model
 from vmatcher_hloc import retrieval as R
 from vmatcher_hloc.errors import ImageError
+from vmatcher_hloc.h5io import names_with_dataset
 from vmatcher_hloc.pairs import pairs_from_retrieval, parse_pairs, parse_retrieval
 
 skimage_data = pytest.importorskip("skimage.data")
@@ -65,10 +66,10 @@ def test_layout_normalisation_resume_and_overwrite(tmp_path, random_matcher, mon
     assert len(calls) == 1  # only the 4th image: the others are resumed
     with h5py.File(out, "r") as fd:
         assert np.array_equal(fd[names[0]]["global_descriptor"][()], descs[names[0]])
-        assert set(R.names_with_dataset(out, "global_descriptor")) == set(names)
+        assert set(names_with_dataset(out, "global_descriptor")) == set(names)
     R.compute_global_descriptors(random_matcher, tmp_path / "images", names[:2], out, resize_max=96,
                                  overwrite=True, progress=False)
-    assert len(calls) == 3 and R.names_with_dataset(out, "global_descriptor") == sorted(names[:2])
+    assert len(calls) == 3 and names_with_dataset(out, "global_descriptor") == sorted(names[:2])
 
     # the same pooling of the same tensor, computed directly
     from vmatcher_hloc.images import load_and_preprocess
@@ -90,7 +91,7 @@ def test_refuses_to_mix_settings_and_names_the_bad_image(tmp_path, random_matche
     with pytest.raises(ImageError, match="missing.png"):
         R.compute_global_descriptors(random_matcher, tmp_path / "images", names + ["missing.png"], out,
                                      resize_max=96, progress=False)
-    assert R.names_with_dataset(out, "global_descriptor") == sorted(names)  # what was done is kept
+    assert names_with_dataset(out, "global_descriptor") == sorted(names)  # what was done is kept
     with pytest.raises(ValueError, match="unknown pooling"):
         R.compute_global_descriptors(random_matcher, tmp_path / "images", names, out, pooling="netvlad")
 
@@ -119,7 +120,8 @@ def test_pairs_from_global_symmetric_dedup_no_self(tmp_path):
 @pytest.mark.slow
 def test_shipped_weights_retrieve_each_views_sibling(tmp_path):
     matcher = load_model("T", weights="shipped", device="cpu")
-    names = _write_views(tmp_path / "images", ["astronaut", "coffee", "rocket"])
+    # 5 photos: random weights rank only ~half of the siblings first, the mean pooling 9 of 10
+    names = _write_views(tmp_path / "images", ["astronaut", "coffee", "rocket", "chelsea", "camera"])
     out = R.compute_global_descriptors(matcher, tmp_path / "images", names, tmp_path / "global.h5",
                                        resize_max=320, progress=False)
     pairs_from_retrieval(out, tmp_path / "top1.txt", 1)  # the file is hloc's layout

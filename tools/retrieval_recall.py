@@ -1,18 +1,23 @@
 """Recall of retrieval pairs (``vmatcher_hloc.retrieval``) against exhaustive-pair ground truth.
 
-Ground truth: a pair overlaps when at least ``--min-inliers`` SIFT matches (OpenCV, ratio test 0.8, images at
-long side <= 1024) survive a RANSAC fundamental-matrix check (2 px). Computed for every pair within a scene;
-pairs of different scenes never overlap. Each scene is evaluated alone, then all images together ("mixed"):
-recall@K = |GT pairs among the symmetric top-K pairs| / |GT pairs|. The mixed set also reports the fraction
-of retrieved pairs whose two images come from the same scene ("same-scene precision").
+Ground truth: a pair overlaps when at least ``--min-inliers`` (20) SIFT matches survive verification (OpenCV
+SIFT, 2000 features at long side <= 1024, mutual nearest neighbours with Lowe's ratio 0.8, MAGSAC fundamental
+matrix at 1 px). Computed for every pair within a scene, and for 100 random cross-scene pairs plus the
+cross-landmark phototourism pairs, which never overlap: their maximum (13) is printed as the noise floor the
+threshold must clear (a plain 2 px RANSAC without the mutual check let such pairs reach 109). Phototourism
+pairs of different landmarks never count as overlapping.
 
-Poolings: the built-in ones of :mod:`vmatcher_hloc.retrieval` (backbone / stack features x mean, GeM,
-power-normalised mean, max), a VLAD-lite (k-means vocabulary fitted on the evaluated images' own backbone
-features; not shipped) and random descriptors (mean over seeds). The shipped default is also run end to end
-through ``compute_global_descriptors`` + ``pairs_from_global`` and must agree with the cached-feature run.
+Each scene is evaluated alone, then all images together ("mixed"): recall@K = |GT pairs among the symmetric
+top-K pairs of ``pairs_from_global``| / |GT pairs|; "scenes" pools the per-scene GT pairs. The mixed set also
+reports the fraction of retrieved pairs whose two images show the same scene ("prec").
 
-    python tools/retrieval_recall.py                 # ~5 min on 2 CPU threads (the stack features dominate)
-    python tools/retrieval_recall.py --no-stack      # backbone poolings only (~1.5 min)
+Poolings: the built-in ones of :mod:`vmatcher_hloc.retrieval` (backbone features, and with ``--stack`` the
+features after the layer stack, x mean, GeM, power-normalised mean, max), a VLAD-lite and a centred GeM (both
+fitted on the evaluated images themselves; not shipped) and random descriptors (mean over seeds). The shipped
+default also runs end to end through ``compute_global_descriptors`` and must equal the cached-feature run.
+
+    python tools/retrieval_recall.py            # ~3 min on 2 CPU threads, +1 min of SIFT on the first run
+    python tools/retrieval_recall.py --stack    # + the stack poolings: +3.5 min (2.1 s per image)
 """
 
 from __future__ import annotations
@@ -164,7 +169,7 @@ def main(argv=None) -> int:
     parser.add_argument("--resize-max", type=int, default=512)
     parser.add_argument("--min-inliers", type=int, default=20)
     parser.add_argument("--ks", type=int, nargs="+", default=[5, 10])
-    parser.add_argument("--no-stack", action="store_true", help="skip the (6x costlier) stack features")
+    parser.add_argument("--stack", action="store_true", help="also the (6x costlier) stack features")
     parser.add_argument("--random-seeds", type=int, default=20)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "vmatcher_retrieval_cache")
@@ -191,7 +196,7 @@ def main(argv=None) -> int:
         print(f"{s}: {len(names)} images, {n_gt}/{len(names) * (len(names) - 1) // 2} GT overlapping pairs")
 
     matcher = load_model("T", weights="shipped", device="cpu")
-    stages = ["backbone"] + ([] if args.no_stack else ["stack"])
+    stages = ["backbone"] + (["stack"] if args.stack else [])
     tokens: dict[str, dict[str, torch.Tensor]] = {s: {} for s in stages}
     seconds = {s: 0.0 for s in stages}
     for name in all_names:
@@ -211,6 +216,9 @@ def main(argv=None) -> int:
         for pool in ("mean", "gem", "mean-pow", "mac"):
             methods[f"{stage}-{pool}"] = [{n: pool_features(t, pool) for n, t in tokens[stage].items()}]
     methods["backbone-vlad16 (fit on the set)"] = [vlad(tokens["backbone"])]
+    gem = methods["backbone-gem"][0]
+    mean = np.mean(list(gem.values()), 0)
+    methods["backbone-gem centred (on the set)"] = [{n: (d - mean) / np.linalg.norm(d - mean) for n, d in gem.items()}]
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -224,7 +232,7 @@ def main(argv=None) -> int:
         print(f"compute_global_descriptors == cached {DEFAULT_POOLING}: max abs diff {worst:.2e}")
         assert worst < 1e-5, worst
 
-        sets = {s: names for s, names in groups.items()}
+        sets = dict(groups)
         sets["mixed"] = all_names
         results = {}
         for method, runs in methods.items():

@@ -5,31 +5,36 @@
 exists; without one, :func:`compute_global_descriptors` writes a file in the same layout from the network's
 1/8 features, and :func:`pairs_from_global` turns either kind of file into symmetric top-K pairs.
 
-Pooling (``DEFAULT_POOLING`` = ``"backbone-mean"``): the VGG backbone's 1/8 feature map (256 channels,
-post-ReLU), each location L2-normalised, averaged over the image, L2-normalised. Chosen by measurement
-(``tools/retrieval_recall.py``, shipped T weights, CPU, resize_max 512, GT overlap = >= 30 SIFT matches
-surviving a RANSAC fundamental-matrix check). Recall@K of the GT pairs by the symmetric top-K pairs:
+Pooling (``DEFAULT_POOLING`` = ``"backbone-gem"``): the VGG backbone's 1/8 feature map (256 channels,
+post-ReLU), generalised-mean pooled over the image (GeM, p = 3), L2-normalised: 0.3-0.4 s per image at 512 px
+on 2 CPU threads. Chosen by measurement (``python tools/retrieval_recall.py --stack``; shipped T weights, CPU,
+resize_max 512). Ground truth: pairs with >= 20 verified SIFT matches (mutual NN + ratio 0.8, MAGSAC
+fundamental matrix at 1 px; never-overlapping pairs reach at most 13). Recall@K = share of the GT pairs found
+among the symmetric top-K pairs of :func:`pairs_from_global`:
 
-=====================  ========  ========  ==============  ==============  =====================
-pooling                5 scenes  5 scenes  mixed (93 img)  mixed (93 img)  cost per image (2 CPU
-                       @K=5      @K=10     @K=5            @K=10           threads, 512 px)
-=====================  ========  ========  ==============  ==============  =====================
-random descriptors     0.64      0.86      0.11            0.21            -
-backbone-mean (chosen) 0.79      0.96      0.67            0.87            0.4 s (backbone only)
-backbone-gem (p=3)     0.77      0.95      0.63            0.84            0.4 s
-backbone-mean-pow      0.79      0.96      0.67            0.87            0.4 s
-stack-mean             0.76      0.95      0.61            0.83            2.3 s (image paired
-                                                                           with itself)
-stack-gem              0.72      0.93      0.53            0.77            2.3 s
-VLAD-lite (k=16)       0.79      0.96      0.68            0.87            0.4 s + k-means on the
-                                                                           collection (tool only)
-=====================  ========  ========  ==============  ==============  =====================
+===============================  =========  ==========  ========  =========  ============  ==============
+pooling                          scenes@5   scenes@10   mixed@5   mixed@10   mixed prec@5  s/image
+===============================  =========  ==========  ========  =========  ============  ==============
+random descriptors               0.42       0.68        0.09      0.19       0.22          -
+backbone-mean (of L2-normed)     0.51       0.78        0.42      0.62       0.60          0.4
+**backbone-gem** (shipped)       0.53       0.77        0.46      0.68       0.62          0.4
+backbone-mean-pow (signed sqrt)  0.52       0.78        0.43      0.62       0.60          0.4
+backbone-mac (max)               0.56       0.81        0.49      0.73       0.61          0.4
+stack-mean                       0.56       0.81        0.49      0.70       0.59          2.1
+stack-gem                        0.57       0.84        0.50      0.74       0.60          2.1
+VLAD-lite, k=16 (tool only)      0.53       0.77        0.50      0.71       0.76          0.4 + k-means
+===============================  =========  ==========  ========  =========  ============  ==============
 
-"5 scenes" pools the GT pairs of the per-scene runs (sacre_coeur 10, sceaux_castle 11, phototourism 13,
-hololens office 32, 7-Scenes kitchen 27 images); "mixed" retrieves among all 93 images at once. The features
-after the Mamba/attention stack are no better and cost ~6x more: the stack is run on the image paired with
-itself (its ``cross`` layers need a second image), i.e. twice. Power normalisation and VLAD-lite (whose
-vocabulary must be fitted on the collection) add nothing measurable, so the shipped pooling is the simplest.
+"scenes": the GT pairs of five scenes each retrieved alone (sacre_coeur 10 images / 32 GT pairs, sceaux_castle
+11 / 45, phototourism 13 / 9, HoloLens office 32 / 15, 7-Scenes kitchen 29 / 176); "mixed": the same 95 images
+retrieved together; "prec": share of the mixed retrieved pairs that show one scene. With 277 GT pairs,
+differences under ~0.04 are noise. Backbone GeM, MAC and the stack poolings are within that of each other
+and clearly above mean pooling on the mixed set; GeM is kept over MAC (equal on these scenes within noise,
+and MAC misses 2 of 10 siblings on the synthetic crops of ``tests/test_retrieval.py``, GeM none). The
+features after the Mamba/attention stack cost 5x more for no significant gain: the stack has cross-image
+layers, so the image must be paired with itself (``net.encode(image, image)``: everything runs twice).
+VLAD-lite needs a vocabulary fitted on the collection (and a centred GeM, fitted likewise, does not help
+recall), so neither is shipped. An hloc NetVLAD/MegaLoc file, when available, is the better retrieval.
 
 File: float32, L2-normalised, written as hloc does; resumable (names already in the file are skipped unless
 ``overwrite``); the file records the settings (``vmatcher_retrieval`` attribute) so a resumed run never mixes
@@ -66,7 +71,7 @@ FINGERPRINT_ATTR = "vmatcher_retrieval"
 #: ``gem`` (generalised mean, p=3), ``mean-pow`` (``mean`` then signed square root) or ``mac`` (max).
 STAGES = ("backbone", "stack")
 POOLS = ("mean", "gem", "mean-pow", "mac")
-DEFAULT_POOLING = "backbone-mean"
+DEFAULT_POOLING = "backbone-gem"
 GEM_P = 3.0
 
 

@@ -8,6 +8,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .common import conv_act
+
 #: (in, out, stride) of block_1 ... block_9
 _BLOCKS = ((1, 64, 2), (64, 64, 1), (64, 64, 1),
            (64, 128, 2), (128, 128, 1), (128, 128, 1),
@@ -36,6 +38,8 @@ class ConvBlock(nn.Module):
             conv=nn.Conv2d(cin, cout, 3, stride, padding=1, bias=True), bn=nn.BatchNorm2d(cout)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if isinstance(self.layer, nn.Conv2d):  # fused BN: conv + ReLU as one oneDNN kernel where it applies
+            return conv_act(self.layer, x, "relu")
         return F.relu(self.layer(x), inplace=True)
 
     def fuse(self) -> None:

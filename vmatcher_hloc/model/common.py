@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
+from torch import nn
 
 Tensor = torch.Tensor
 GridSize = tuple[int, int]
@@ -76,3 +78,49 @@ def tokens_to_map(tokens: Tensor, hw: GridSize) -> Tensor:
 def map_to_tokens(feature_map: Tensor) -> Tensor:
     """(B, C, H, W) -> (B, H*W, C) row-major tokens."""
     return feature_map.flatten(2).transpose(1, 2)
+
+
+def fused_dtype(x: Tensor) -> torch.dtype | None:
+    """The dtype a fused oneDNN op runs in for ``x``, or None where the plain ops run (the ``onednn`` backend
+    of :mod:`.kernels` does not apply: switched off, GPU, autograd, or no oneDNN post-op kernels)."""
+    from .kernels import applies
+
+    if not _HAS_POINTWISE_CONV or applies("onednn", x) is None:
+        return None
+    dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
+    return dtype if dtype in (torch.float32, torch.bfloat16) else None
+
+
+def conv_act(conv: nn.Conv2d, x: Tensor, act: str = "relu", slope: float = 0.01) -> Tensor:
+    """``act(conv(x))`` for ``act`` in relu / leaky_relu: one oneDNN kernel (the activation as a post-op)
+    where the ``onednn`` backend applies, plain ops otherwise."""
+    dtype = fused_dtype(x)
+    if dtype is not None and conv.padding_mode == "zeros":
+        bias = conv.bias.to(dtype) if conv.bias is not None else None
+        return torch.ops.mkldnn._convolution_pointwise(
+            x.to(dtype), conv.weight.to(dtype), bias, conv.padding, conv.stride, conv.dilation, conv.groups,
+            act, [slope] if act == "leaky_relu" else [], "")
+    y = conv(x)
+    return F.relu(y) if act == "relu" else F.leaky_relu(y, slope)
+
+
+def conv_add(conv: nn.Conv2d, x: Tensor, other: Tensor) -> Tensor:
+    """``conv(x) + other``: one oneDNN kernel (the sum as a post-op) where the ``onednn`` backend applies."""
+    dtype = fused_dtype(x)
+    if dtype is not None and conv.padding_mode == "zeros" and other.shape == (x.shape[0], conv.out_channels,
+                                                                              *x.shape[2:]):
+        bias = conv.bias.to(dtype) if conv.bias is not None else None
+        return torch.ops.mkldnn._convolution_pointwise.binary(
+            x.to(dtype), other.to(dtype), conv.weight.to(dtype), bias, conv.padding, conv.stride, conv.dilation,
+            conv.groups, "add", None, None, [], None)
+    return conv(x) + other
+
+
+def _has_pointwise_conv() -> bool:
+    try:
+        return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+    except (AttributeError, RuntimeError):
+        return False
+
+
+_HAS_POINTWISE_CONV = _has_pointwise_conv()

@@ -10,7 +10,7 @@ from torch import nn
 from ..config import FineMatchingConfig
 from .backbone import fuse_conv_bn
 from . import kernels
-from .common import GridSize, numpy_rows, tokens_to_map
+from .common import GridSize, conv_act, conv_add, numpy_rows, tokens_to_map
 
 
 def conv1x1(cin: int, cout: int) -> nn.Conv2d:
@@ -130,7 +130,10 @@ def conv_float_output(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
 def conv_bn_leaky_conv(seq: nn.Sequential, x: torch.Tensor, float_output: bool = False) -> torch.Tensor:
     """``layer*_outconv2``: conv3x3 -> BN (Identity after :meth:`FinePreprocess.fuse`) -> LeakyReLU -> conv3x3;
     ``float_output``: the last conv by :func:`conv_float_output`."""
-    hidden = seq[2](seq[1](seq[0](x)))
+    if isinstance(seq[1], nn.Identity):  # BN fused into the conv: conv + LeakyReLU as one kernel
+        hidden = conv_act(seq[0], x, "leaky_relu", seq[2].negative_slope)
+    else:
+        hidden = seq[2](seq[1](seq[0](x)))
     return conv_float_output(seq[3], hidden) if float_output else seq[3](hidden)
 
 
@@ -153,9 +156,10 @@ class FinePreprocess(nn.Module):
     def half_map(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor) -> torch.Tensor:
         """The fine map before its last up2: (B, 64, H/2, W/2)."""
         c = _up2(self.layer3_outconv(feat_c))
-        x2 = _up2(conv_bn_leaky_conv(self.layer2_outconv2, self.layer2_outconv(feats_x2) + c))
+        x2 = _up2(conv_bn_leaky_conv(self.layer2_outconv2, conv_add(self.layer2_outconv, feats_x2, c)))
         # the fine features in float32 under bf16 autocast: their bf16 rounding moves stage-1 pixels
-        return conv_bn_leaky_conv(self.layer1_outconv2, self.layer1_outconv(feats_x1) + x2, float_output=True)
+        return conv_bn_leaky_conv(self.layer1_outconv2, conv_add(self.layer1_outconv, feats_x1, x2),
+                                  float_output=True)
 
     def fine_map(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor) -> torch.Tensor:
         """The full-resolution fine map (B, 64, H, W) (the windows are taken without building it)."""

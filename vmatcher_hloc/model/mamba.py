@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import MambaConfig
-from .common import GridSize, map_pair
+from .common import GridSize, fused_dtype, map_pair
 from .scan import selective_scan
 
 
@@ -21,6 +21,13 @@ def depthwise_conv_silu(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """SiLU(depthwise 'same' conv1d) of time-major (B, L, C) tokens with a (C, 1, k) weight, no bias ->
     (B, L, C). Run as a conv2d on the tokens seen as a channels-last (B, C, 1, L) image, whose result is
     time-major again: nothing is transposed."""
+    dtype = fused_dtype(x)
+    if dtype is not None:  # one oneDNN kernel: the conv with SiLU as a post-op
+        image = x.to(dtype).transpose(1, 2).unsqueeze(2)  # (B, C, 1, L), channels-last strides
+        out = torch.ops.mkldnn._convolution_pointwise(
+            image, weight.to(dtype).unsqueeze(2), None, [0, weight.shape[-1] // 2], [1, 1], [1, 1],
+            weight.shape[0], "swish", [], "")
+        return out.squeeze(2).transpose(1, 2)
     image = x.transpose(1, 2).unsqueeze(2)  # (B, C, 1, L), channels-last strides
     out = F.conv2d(image, weight.unsqueeze(2), padding=(0, weight.shape[-1] // 2), groups=weight.shape[0])
     return F.silu(out).squeeze(2).transpose(1, 2)

@@ -146,12 +146,10 @@ def map_images(image_dir: str | Path, outputs: str | Path, pairs: str | Path | N
 
     image_options = {k: v for k, v in (("camera_model", camera_model), ("camera_params", camera_params)) if v}
     timings: dict[str, float] = {}
-    t = time.perf_counter()
     rec = reconstruct(sfm_dir, image_dir, pairs_path, features, matches, camera_mode=camera_mode,
                       image_list=names, image_options=image_options or None, mapper_options=mapper_options,
                       mapper=mapper, timings=timings)
     stages.update(timings)
-    stages["sfm"] = time.perf_counter() - t
 
     summary: dict[str, Any] = {
         "images": str(image_dir), "num_input_images": len(names), "skipped_files": skipped,
