@@ -1,4 +1,5 @@
-"""Parity with the reference VMatcher forward (../shared/fixtures/parity; T copied into tests/fixtures).
+"""Parity with the reference VMatcher forward (fixtures from the official code: T in tests/fixtures, B and
+T-Bi in the shared data folder).
 
 Tolerances are the ones suggested by the fixture README (about 10x above what an independent
 re-implementation reached); match ids and stage-1 indices must be exactly equal.

@@ -13,7 +13,7 @@ from vmatcher_hloc.model.coarse import CoarseMatching
 from vmatcher_hloc.model.fine import FineMatching, gather_windows
 
 SHORT = {"mamba_v": "mv", "mamba_v_s": "mv_s"}
-# spec §3
+# the layer allocation of the reference (allocate_auto)
 PATTERN_B = ("mv mlp mv_s mlp self mv mlp mv_s mlp cross mv mlp mv_s mlp self mv mlp mv_s mlp cross "
              "mv mlp mv_s mlp").split()
 
@@ -73,7 +73,7 @@ def test_rotary_rotate_half() -> None:
 
 
 def _mixer_reference(mixer, u: torch.Tensor, bias_times: int) -> torch.Tensor:
-    """Spec §5.4 written out: dt = dt_proj(dt_low) (bias included), scan adds delta_bias = b again."""
+    """The reference quirk written out: dt = dt_proj(dt_low) (bias included), the scan adds delta_bias = b again."""
     import torch.nn.functional as F
     from vmatcher_hloc.model.scan import selective_scan_ref
 

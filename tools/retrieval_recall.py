@@ -46,7 +46,7 @@ from vmatcher_hloc.images import load_and_preprocess  # noqa: E402
 from vmatcher_hloc.retrieval import (DEFAULT_POOLING, compute_global_descriptors, local_features,  # noqa: E402
                                      pairs_from_global, pool_features)
 
-DATA = Path("/work/shared/data")
+DATA = Path(__file__).resolve().parents[1] / "data"  # --root overrides
 
 
 def scenes(root: Path) -> dict[str, list[str]]:

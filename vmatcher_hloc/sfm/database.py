@@ -1,4 +1,4 @@
-"""COLMAP database I/O for hloc-layout features and matches (spec §11, §12, §16), for pycolmap 4.2.
+"""COLMAP database I/O for hloc-layout features and matches, for pycolmap 4.2.
 
 The functions keep hloc's names, arguments and order of operations (``create_empty_db``, ``import_images``,
 ``get_image_ids``, ``create_db_from_model``, ``import_features``, ``import_matches``,

@@ -1,4 +1,4 @@
-"""Structure from motion from hloc-layout features and matches (hloc's ``reconstruction.py``, spec §12).
+"""Structure from motion from hloc-layout features and matches (hloc's ``reconstruction.py``).
 
 ``main(sfm_dir, image_dir, pairs, features, matches, ...)`` builds ``sfm_dir/database.db``, imports images,
 keypoints and matches, verifies the matches with RANSAC and runs one of COLMAP 4's mappers:

@@ -1,4 +1,4 @@
-"""Triangulation of hloc-layout matches from known camera poses (hloc's ``triangulation.py``, spec §11).
+"""Triangulation of hloc-layout matches from known camera poses (hloc's ``triangulation.py``).
 
 ``main(sfm_dir, reference_model, image_dir, pairs, features, matches, ...)`` copies the reference model's cameras,
 rigs, frames and images (same ids) into ``sfm_dir/database.db``, imports keypoints and matches, keeps the matches
