@@ -59,6 +59,7 @@ def test_import_keeps_large_freed_blocks_in_the_heap() -> None:
     assert tuned["free_in_heap_after"] >= 24 << 20  # freed, kept for reuse instead of trimmed
     untouched = _probe(VMATCHER_TUNE_PROCESS="0", OMP_WAIT_POLICY="ACTIVE")
     assert untouched["omp"] == "ACTIVE"
+    assert _probe(OMP_WAIT_POLICY="ACTIVE")["omp"] == "ACTIVE"  # a user's own value survives the import
 
 
 def test_user_settings_win(monkeypatch) -> None:
