@@ -469,3 +469,24 @@ def test_conv_float_output_is_the_float32_conv_of_the_bf16_operands() -> None:
     assert y.requires_grad and torch.equal(y, out)
     y.sum().backward()
     assert conv.weight.grad is not None
+
+
+def test_fused_onednn_convs_never_run_where_a_weight_needs_its_gradient() -> None:
+    """The oneDNN post-op kernels have no backward: with a trainable conv fed by a frozen (no-grad) input, the
+    plain ops must run, so the weight's gradient equals PyTorch's."""
+    from torch import nn
+
+    from vmatcher_hloc.model.common import conv_act, conv_add
+
+    torch.manual_seed(0)
+    conv = nn.Conv2d(8, 8, 3, padding=1)
+    x = torch.randn(1, 8, 12, 12).contiguous(memory_format=torch.channels_last)
+    other = torch.randn(1, 8, 12, 12)
+    for fused, plain in ((lambda: conv_act(conv, x, "leaky_relu", 0.1), lambda: torch.nn.functional.leaky_relu(conv(x), 0.1)),
+                         (lambda: conv_add(conv, x, other), lambda: conv(x) + other)):
+        conv.zero_grad()
+        fused().square().sum().backward()
+        got = conv.weight.grad.clone()
+        conv.zero_grad()
+        plain().square().sum().backward()
+        torch.testing.assert_close(got, conv.weight.grad)

@@ -80,12 +80,13 @@ def map_to_tokens(feature_map: Tensor) -> Tensor:
     return feature_map.flatten(2).transpose(1, 2)
 
 
-def fused_dtype(x: Tensor) -> torch.dtype | None:
-    """The dtype a fused oneDNN op runs in for ``x``, or None where the plain ops run (the ``onednn`` backend
-    of :mod:`.kernels` does not apply: switched off, GPU, autograd, or no oneDNN post-op kernels)."""
+def fused_dtype(x: Tensor, *params: Tensor | None) -> torch.dtype | None:
+    """The dtype a fused oneDNN op on input ``x`` with weights ``params`` runs in, or None where the plain
+    ops run (the ``onednn`` backend of :mod:`.kernels` does not apply: switched off, GPU, no oneDNN post-op
+    kernels, or a gradient is needed for the input or a weight: the fused ops have no backward)."""
     from .kernels import applies
 
-    if not _HAS_POINTWISE_CONV or applies("onednn", x) is None:
+    if not _HAS_POINTWISE_CONV or applies("onednn", x, *params) is None:
         return None
     dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
     return dtype if dtype in (torch.float32, torch.bfloat16) else None
@@ -94,7 +95,7 @@ def fused_dtype(x: Tensor) -> torch.dtype | None:
 def conv_act(conv: nn.Conv2d, x: Tensor, act: str = "relu", slope: float = 0.01) -> Tensor:
     """``act(conv(x))`` for ``act`` in relu / leaky_relu: one oneDNN kernel (the activation as a post-op)
     where the ``onednn`` backend applies, plain ops otherwise."""
-    dtype = fused_dtype(x)
+    dtype = fused_dtype(x, conv.weight, conv.bias)
     if dtype is not None and conv.padding_mode == "zeros":
         bias = conv.bias.to(dtype) if conv.bias is not None else None
         return torch.ops.mkldnn._convolution_pointwise(
@@ -106,7 +107,7 @@ def conv_act(conv: nn.Conv2d, x: Tensor, act: str = "relu", slope: float = 0.01)
 
 def conv_add(conv: nn.Conv2d, x: Tensor, other: Tensor) -> Tensor:
     """``conv(x) + other``: one oneDNN kernel (the sum as a post-op) where the ``onednn`` backend applies."""
-    dtype = fused_dtype(x)
+    dtype = fused_dtype(x, conv.weight, conv.bias, other)
     if dtype is not None and conv.padding_mode == "zeros" and other.shape == (x.shape[0], conv.out_channels,
                                                                               *x.shape[2:]):
         bias = conv.bias.to(dtype) if conv.bias is not None else None

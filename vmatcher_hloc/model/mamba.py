@@ -21,7 +21,7 @@ def depthwise_conv_silu(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """SiLU(depthwise 'same' conv1d) of time-major (B, L, C) tokens with a (C, 1, k) weight, no bias ->
     (B, L, C). Run as a conv2d on the tokens seen as a channels-last (B, C, 1, L) image, whose result is
     time-major again: nothing is transposed."""
-    dtype = fused_dtype(x)
+    dtype = fused_dtype(x, weight)
     if dtype is not None:  # one oneDNN kernel: the conv with SiLU as a post-op
         image = x.to(dtype).transpose(1, 2).unsqueeze(2)  # (B, C, 1, L), channels-last strides
         out = torch.ops.mkldnn._convolution_pointwise(
