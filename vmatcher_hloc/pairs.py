@@ -62,6 +62,21 @@ def parse_pairs(path: str | Path) -> list[Pair]:
     return pairs
 
 
+def unique_pairs(pairs: Sequence[Pair], skip_self: bool = False) -> list[Pair]:
+    """Drop repeated pairs and reversed duplicates, keeping the first orientation, in file order;
+    ``skip_self`` also drops (with a warning) pairs of an image with itself."""
+    seen, out = set(), []
+    for a, b in pairs:
+        if skip_self and a == b:
+            logger.warning("Skipping the self-pair (%s, %s).", a, b)
+            continue
+        if (a, b) in seen or (b, a) in seen:
+            continue
+        seen.add((a, b))
+        out.append((a, b))
+    return out
+
+
 def parse_retrieval(path: str | Path) -> dict[str, list[str]]:
     """hloc ``parse_retrieval``: ``{name0: [name1, ...]}`` in file order."""
     retrieval: dict[str, list[str]] = defaultdict(list)

@@ -27,7 +27,7 @@ import torch
 from tqdm import tqdm
 
 from ..errors import ImageError, VMatcherError
-from ..pairs import parse_pairs
+from ..pairs import parse_pairs, unique_pairs
 from . import merge
 from .dense import run_dense
 from ..h5io import (Staging, check_name, commit, is_complete_pair, list_feature_names, names_to_pair, pair_keys,
@@ -43,17 +43,6 @@ MAX_LISTED_MISSING = 200
 
 class PairsError(VMatcherError):
     """Pairs that cannot be stored in hloc's layout (bad names, colliding pair keys)."""
-
-
-def unique_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
-    """Drop repeated pairs and reversed duplicates, keeping the first orientation, in file order."""
-    seen, out = set(), []
-    for a, b in pairs:
-        if (a, b) in seen or (b, a) in seen:
-            continue
-        seen.add((a, b))
-        out.append((a, b))
-    return out
 
 
 def check_pairs(pairs: Sequence[tuple[str, str]]) -> None:

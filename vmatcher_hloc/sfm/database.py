@@ -23,7 +23,7 @@ import functools
 import logging
 import math
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Optional, Sequence, Union
+from typing import Any, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import pycolmap
@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from ..errors import ImageError, VMatcherError
 from ..h5io import get_keypoints, get_matches, list_feature_names
-from ..pairs import parse_pairs
+from ..pairs import parse_pairs, unique_pairs
 
 logger = logging.getLogger(__name__)
 
@@ -245,25 +245,12 @@ def create_db_from_model(reconstruction: "pycolmap.Reconstruction", database_pat
 # ---------------------------------------------------------------------------------------------------------------
 # pairs, features and matches
 
-def read_pairs(pairs_path: Path) -> list[Pair]:
-    """Pairs of an hloc pairs file in file order (``vmatcher_hloc.pairs.parse_pairs``)."""
-    return parse_pairs(pairs_path)
-
-
-def unique_pairs(pairs: Iterable[Pair]) -> list[Pair]:
-    """Pairs without repeats in either order and without self-pairs, first occurrence kept (hloc's dedup)."""
-    seen: set[frozenset] = set()
-    out = []
-    for name0, name1 in pairs:
-        if name0 == name1:
-            logger.warning("Skipping the self-pair (%s, %s).", name0, name1)
-            continue
-        key = frozenset((name0, name1))
-        if key in seen:
-            continue
-        seen.add(key)
-        out.append((name0, name1))
-    return out
+def _pair_ids(name0: str, name1: str, image_ids: Mapping[str, int], pairs_path: Path, where: str) -> tuple[int, int]:
+    """The database ids of a pair's two images; an error naming the pair when one is not in ``where``."""
+    for name in (name0, name1):
+        if name not in image_ids:
+            raise UnknownImageError(f"pair ({name0}, {name1}) of {pairs_path}: image {name!r} is not in {where}")
+    return image_ids[name0], image_ids[name1]
 
 
 def check_pairs(pairs: Sequence[Pair], image_ids: Mapping[str, int], features_path: Path,
@@ -348,14 +335,10 @@ def import_matches(image_ids: Mapping[str, int], db: "pycolmap.Database", pairs_
     is strictly greater (hloc; 0 or None keeps all).
     """
     logger.info("Importing matches into the database...")
-    pairs = unique_pairs(read_pairs(pairs_path))
+    pairs = unique_pairs(parse_pairs(pairs_path), skip_self=True)
     written = []
     for name0, name1 in tqdm(pairs, desc="matches", unit="pairs"):
-        for name in (name0, name1):
-            if name not in image_ids:
-                raise UnknownImageError(f"pair ({name0}, {name1}) of {pairs_path}: image {name!r} is not in "
-                                        "the database")
-        id0, id1 = image_ids[name0], image_ids[name1]
+        id0, id1 = _pair_ids(name0, name1, image_ids, pairs_path, "the database")
         matches = read_pair_matches(matches_path, name0, name1, min_match_score)
         _check_indices(matches, db.num_keypoints_for_image(id0), db.num_keypoints_for_image(id1),
                        name0, name1, matches_path)
@@ -422,7 +405,7 @@ def geometric_verification(image_ids: Mapping[str, int], reference: "pycolmap.Re
     pairs without matches get an empty ``UNDEFINED`` one. Returns per-pair inlier counts and ratios.
     """
     logger.info("Performing geometric verification of the matches...")
-    pairs = unique_pairs(read_pairs(pairs_path))
+    pairs = unique_pairs(parse_pairs(pairs_path), skip_self=True)
 
     @functools.lru_cache(maxsize=256)
     def normalised(name: str) -> tuple[np.ndarray, float]:
@@ -435,11 +418,7 @@ def geometric_verification(image_ids: Mapping[str, int], reference: "pycolmap.Re
 
     stats: dict[Pair, tuple[int, int]] = {}
     for name0, name1 in tqdm(pairs, desc="verification", unit="pairs"):
-        for name in (name0, name1):
-            if name not in image_ids:
-                raise UnknownImageError(f"pair ({name0}, {name1}) of {pairs_path}: image {name!r} is not in "
-                                        "the reference model")
-        id0, id1 = image_ids[name0], image_ids[name1]
+        id0, id1 = _pair_ids(name0, name1, image_ids, pairs_path, "the reference model")
         matches = read_pair_matches(matches_path, name0, name1, min_match_score)
         if len(matches) == 0:
             db.write_two_view_geometry(id0, id1, pycolmap.TwoViewGeometry())
@@ -483,7 +462,7 @@ def read_two_view_geometries(database_path: Path) -> dict[Pair, "pycolmap.TwoVie
 __all__ = ["SfMInputError", "UnknownImageError", "MissingFeaturesError", "MissingPairError", "InvalidMatchesError",
            "ReferenceModelError", "OptionsError", "OutputCapture", "VERIFY_OPTIONS", "make_options",
            "parse_option_args", "to_camera_mode", "create_empty_db", "import_images", "get_image_ids",
-           "create_db_from_model", "read_pairs", "unique_pairs", "check_pairs", "import_features",
+           "create_db_from_model", "check_pairs", "import_features",
            "read_pair_matches", "two_view_geometry", "import_matches", "write_colmap_pairs",
            "estimation_and_geometric_verification", "compute_epipolar_errors", "geometric_verification",
            "read_two_view_geometries"]

@@ -24,9 +24,10 @@ from typing import Any, Mapping, Optional, Sequence, Union
 import pycolmap
 from tqdm import tqdm
 
+from ..pairs import parse_pairs, unique_pairs
 from .database import (OptionsError, OutputCapture, check_pairs, create_empty_db,
                        estimation_and_geometric_verification, get_image_ids, import_features, import_images,
-                       import_matches, make_options, parse_option_args, read_pairs, to_camera_mode, unique_pairs,
+                       import_matches, make_options, parse_option_args, to_camera_mode, 
                        write_colmap_pairs)
 from .summary import summarize
 
@@ -180,7 +181,7 @@ def main(sfm_dir: Path, image_dir: Path, pairs: Path, features: Path, matches: P
     import_images(image_dir, database, to_camera_mode(camera_mode), image_list, image_options)
     image_ids = get_image_ids(database)
     where = "the image list" if image_list else f"the image folder {image_dir}"
-    check_pairs(unique_pairs(read_pairs(pairs)), image_ids, features, pairs, where=where)
+    check_pairs(unique_pairs(parse_pairs(pairs), skip_self=True), image_ids, features, pairs, where=where)
     with pycolmap.Database.open(database) as db:
         import_features(image_ids, db, features)
         written = import_matches(image_ids, db, pairs, matches, min_match_score, skip_geometric_verification)

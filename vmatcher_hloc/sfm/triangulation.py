@@ -18,9 +18,10 @@ from typing import Any, Mapping, Optional, Union
 
 import pycolmap
 
+from ..pairs import parse_pairs, unique_pairs
 from .database import (OptionsError, OutputCapture, ReferenceModelError, TwoViewConfig, check_pairs,
                        create_db_from_model, estimation_and_geometric_verification, geometric_verification,
-                       import_features, import_matches, make_options, parse_option_args, read_pairs, unique_pairs,
+                       import_features, import_matches, make_options, parse_option_args, 
                        write_colmap_pairs)
 from .summary import summarize
 
@@ -85,7 +86,8 @@ def main(sfm_dir: Path, reference_model: Union[Path, "pycolmap.Reconstruction"],
     reference = load_reference(reference_model)
 
     image_ids = create_db_from_model(reference, database)
-    check_pairs(unique_pairs(read_pairs(pairs)), image_ids, features, pairs, where="the reference model")
+    check_pairs(unique_pairs(parse_pairs(pairs), skip_self=True), image_ids, features, pairs,
+                where="the reference model")
     with pycolmap.Database.open(database) as db:
         import_features(image_ids, db, features)
         written = import_matches(image_ids, db, pairs, matches, min_match_score, skip_geometric_verification,
