@@ -1,4 +1,4 @@
-"""VMatcher T/B x full/Opt x fp32/bf16 against LoFTR (kornia) and EfficientLoFTR (transformers) on the CPU.
+"""VMatcher T/B x full/Opt x fp32/bf16 against LoFTR (kornia) and ELoFTR (efficientloftr-inference) on the CPU.
 
 Every configuration runs in its own worker process (so that its peak RSS is its own); the parent sends
 "run once" to the workers in turn, so the configurations are timed interleaved under the same machine
@@ -198,18 +198,20 @@ def build(config: str, weights: str | None, device: str = "cpu"):
 
         return run, "kornia LoFTR (outdoor config), random weights, coarse thr 0"
     if family == "eloftr":
-        from transformers import EfficientLoFTRConfig, EfficientLoFTRForKeypointMatching
+        # ELoFTR's own code (the efficientloftr-inference package), RepVGG and the fine convs reparameterized
+        # as its inference path does; full config (dual softmax)
+        from efficientloftr_inference import LoFTR as ELoFTR, full_config, reparameter
 
-        net = EfficientLoFTRForKeypointMatching(EfficientLoFTRConfig(coarse_matching_threshold=0.0))
-        net = net.eval().to(device, memory_format=fmt)
+        net = reparameter(ELoFTR(config=full_config(coarse_threshold=0.0, npe_long_side=832)).eval())
+        net = net.to(device, memory_format=fmt)
 
         def run(a, b):
-            pixels = torch.stack([a, b], 1).expand(-1, -1, 3, -1, -1)  # (1, 2, 3, H, W)
+            data = {"image0": a.contiguous(memory_format=fmt), "image1": b.contiguous(memory_format=fmt)}
             with torch.inference_mode(), autocast:
-                out = net(pixel_values=pixels)
-            return int((out.matches[0, 0] > -1).sum())
+                net(data)
+            return len(data["mkpts0_f"])
 
-        return run, "transformers EfficientLoFTR (default config), random weights, coarse thr 0"
+        return run, "efficientloftr-inference ELoFTR (full config, reparameterized), random weights, coarse thr 0"
     raise ValueError(f"unknown configuration {config!r}")
 
 

@@ -10,6 +10,13 @@ from numba import njit
 from ._numba_util import load_f32, run_split, store_f32
 from ._scan_numba import expf
 
+# sums and maxima may be reordered (vectorised): the similarities are finite (NaNs are zeroed before)
+_REDUCE = {"contract", "reassoc", "nsz", "nnan", "ninf"}
+# conf is built as (2^63 p_col) (2^63 p_row) = 2^126 conf: the same bits and order where p_col p_row is a
+# normal float, but without the subnormal products (p ~ 1e-20, common on peaked real windows) that x86
+# computes ~100x slower
+_TWO63 = np.float32(2.0 ** 63)
+
 
 @njit(nogil=True, cache=True, boundscheck=False)
 def bilinear_windows(x, b_ids, row_ids, row_w, col_ids, col_w, out, m0, m1):
@@ -41,59 +48,65 @@ def windows(x: np.ndarray, b_ids: np.ndarray, row_ids: np.ndarray, row_w: np.nda
     run_split(bilinear_windows, len(b_ids), threads, x, b_ids, row_ids, row_w, col_ids, col_w, out)
 
 
-@njit(nogil=True, cache=True, boundscheck=False)
+@njit(nogil=True, fastmath=_REDUCE, cache=True, boundscheck=False)
 def dual_softmax_argmax_rows(sim, scale, window, out, m0, m1):
     """Stage 1 for matches [m0, m1): with S = scale * sim[m], out[m] = argmax over (i, c) of
     softmax_i(S)[i, j(c)] * softmax_j(S)[i, j(c)], flattened as i * window^2 + c, where c runs over the
     central window x window crop of image 1's (window + 2)^2 padded pixels and j(c) is its padded index.
-    First maximum wins, as torch.argmax. float32 throughout, with the kernel's exp (~1 ulp): near-ties
-    (relative gaps below ~1e-6) can resolve differently from torch's softmax."""
+    First maximum wins, as torch.argmax. float32 throughout, with the kernel's exp (~1 ulp) and vectorised
+    (reordered) sums: near-ties (relative gaps below ~1e-6) can resolve differently from torch's softmax."""
     rows, cols = sim.shape[1], sim.shape[2]
     side = window + 2
-    s = np.empty((rows, cols), np.float32)
+    # padded column j -> its central-crop index, or -1 on the one-pixel border (masked to conf -1)
+    crop_of = np.full(cols, -1, np.int64)
+    inside = np.zeros(cols, np.float32)
+    for r in range(window):
+        for c in range(window):
+            crop_of[(r + 1) * side + c + 1] = r * window + c
+            inside[(r + 1) * side + c + 1] = np.float32(1.0)
     col_max = np.empty(cols, np.float32)
     col_inv = np.empty(cols, np.float32)
     e_col = np.empty((rows, cols), np.float32)
     e_row = np.empty((rows, cols), np.float32)
     row_inv = np.empty(rows, np.float32)
-    conf = np.empty(window, np.float32)
+    conf = np.empty(cols, np.float32)
     for m in range(m0, m1):
-        for i in range(rows):
-            for j in range(cols):
-                s[i, j] = sim[m, i, j] * scale  # scale is 1 / C, a power of two: exact
-        col_max[:] = s[0]
+        x = sim[m]  # (x - max) * scale = x * scale - max * scale exactly: scale is a power of two
+        col_max[:] = x[0]
         for i in range(1, rows):
             for j in range(cols):
-                col_max[j] = max(col_max[j], s[i, j])
+                col_max[j] = max(col_max[j], x[i, j])
         col_inv[:] = np.float32(0.0)
-        for i in range(rows):  # separate loops so that each vectorises (a float sum in one would not)
-            top = s[i, 0]
-            for j in range(1, cols):
-                top = max(top, s[i, j])
+        for i in range(rows):
+            top = x[i, 0]
             for j in range(cols):
-                e_col[i, j] = expf(s[i, j] - col_max[j])
-                e_row[i, j] = expf(s[i, j] - top)
-            for j in range(cols):
-                col_inv[j] += e_col[i, j]
+                top = max(top, x[i, j])
             total = np.float32(0.0)
             for j in range(cols):
+                e_row[i, j] = expf((x[i, j] - top) * scale)
+                e_col[i, j] = expf((x[i, j] - col_max[j]) * scale)
                 total += e_row[i, j]
+                col_inv[j] += e_col[i, j]
             row_inv[i] = np.float32(1.0) / total
         for j in range(cols):
             col_inv[j] = np.float32(1.0) / col_inv[j]
         best = np.float32(-1.0)
         best_idx = 0
         for i in range(rows):
-            for r in range(window):
-                base = (r + 1) * side + 1
-                for c in range(window):
-                    conf[c] = (e_col[i, base + c] * col_inv[base + c]) * (e_row[i, base + c] * row_inv[i])
-                for c in range(window):
-                    if conf[c] > best:
-                        best = conf[c]
-                        best_idx = (i * window + r) * window + c
+            inv = row_inv[i]
+            top = np.float32(-1.0)
+            for j in range(cols):
+                conf[j] = ((e_col[i, j] * _TWO63) * col_inv[j]) * ((e_row[i, j] * _TWO63) * inv) * inside[j] + (
+                    inside[j] - np.float32(1.0))
+                top = max(top, conf[j])
+            if top > best:  # a strictly larger maximum than earlier rows': its first position in the crop
+                for j in range(cols):
+                    if conf[j] == top:
+                        best, best_idx = top, i * window * window + crop_of[j]
+                        break
         out[m] = best_idx
 
 
 def dual_softmax_argmax(sim: np.ndarray, scale: float, window: int, out: np.ndarray, threads: int) -> None:
     run_split(dual_softmax_argmax_rows, sim.shape[0], threads, sim, np.float32(scale), window, out)
+

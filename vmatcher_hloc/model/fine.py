@@ -258,15 +258,19 @@ class FineMatching(nn.Module):
         m, w = len(win0), self.cfg.fine_window_size
         if m == 0:
             return win0.new_zeros(0, 2, dtype=torch.float32)
+        c, d = win0.shape[-1], self.cfg.local_regress_slicedim
         with torch.autocast(win0.device.type, enabled=False):
-            rows = win0[torch.arange(m, device=win0.device), idx_l][:, None].float()
-            grid = self.pixel_similarity(rows, win1.float()).reshape(m, w + 2, w + 2)
+            # (row / C) . win1 instead of (row / sqrt C) . (win1 / sqrt C): one row scaled, not all of win1
+            # (the same bits where sqrt C is a power of two, as C = 64)
+            rows = win0[torch.arange(m, device=win0.device), idx_l, None, :-d].float() / c
+            grid = torch.bmm(rows, win1[..., :-d].float().transpose(1, 2)).reshape(m, w + 2, w + 2)
         return window_softargmax(grid, torch.div(idx_r, w, rounding_mode="floor") + 1, idx_r % w + 1,
                                  self.cfg.local_regress_temperature)
 
-    def _stage1_blocks(self, win0: torch.Tensor, win1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Inference: the stage-1 argmax (M,) of conf_matrix_f, built ``block`` matches at a time, and the
-        one row of sim_matrix_ff that stage 2 reads, (M, 1, (W+2)^2); neither matrix is kept. The products
+    def _stage1_blocks(self, win0: torch.Tensor, win1: torch.Tensor,
+                       with_ff: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Inference: the stage-1 argmax (M,) of conf_matrix_f, built ``block`` matches at a time, and (with
+        ``with_ff``) the one row of sim_matrix_ff that stage 2 reads, (M, 1, (W+2)^2); neither matrix is kept. The products
         run in fp32 even under bf16 autocast: bf16-rounded pixel similarities flip many stage-1 argmaxes,
         and these products are a small part of the forward."""
         d = self.cfg.local_regress_slicedim
@@ -274,6 +278,8 @@ class FineMatching(nn.Module):
         with torch.autocast(win0.device.type, enabled=False):
             idx = torch.cat([self._stage1_argmax(win0[k:k + self.block].float(), win1[k:k + self.block].float(),
                                                  kernel) for k in range(0, len(win0), self.block)])
+            if not with_ff:
+                return idx, None
             idx_l = torch.div(idx, win0.shape[1], rounding_mode="floor")
             rows = win0[torch.arange(len(win0), device=win0.device), idx_l, -d:].float()
             sim_ff = torch.bmm(rows[:, None], (win1[..., -d:].float() / d ** 0.5).transpose(1, 2))
@@ -327,7 +333,7 @@ class FineMatching(nn.Module):
             conf_f, sim_ff = sims["conf_matrix_f"], sims["sim_matrix_ff"]
             idx = conf_f.reshape(m, -1).argmax(dim=-1)
         else:
-            idx, sim_ff = self._stage1_blocks(win0, win1)
+            idx, sim_ff = self._stage1_blocks(win0, win1, with_ff=self.cfg.subpixel != "softargmax")
         idx_l, idx_r = torch.div(idx, ww, rounding_mode="floor"), idx % ww
         offsets = _pixel_offsets(w, win0.device)
         stage1_0 = mkpts0_c + offsets[idx_l] * scale0
