@@ -19,9 +19,11 @@ most fine-stage work). The commands of docs/BENCHMARKS.md:
     python benchmarks/bench_matchers.py --size 1184x888 --runs 3 --configs vmatcher-t-opt-bf16 vmatcher-b-opt-bf16
     python benchmarks/bench_matchers.py --fidelity --weights vmatcher_hloc/weights/vmatcher-t_homography.pt
 
-Before/after timings of two checkouts in one run: ``PYTHONPATH=<checkout>`` times the package found there
-(its path is printed); the VMatcher workers speak both the current API (``load_model(variant, weights)``) and
-the older one (``load_model(name, weights=None)``, None meaning shipped, else random), see ``load_vmatcher``.
+Before/after timings of two checkouts in one run, interleaved: a VMatcher configuration with ``@<checkout>``
+(``--configs vmatcher-t-opt-fp32@/tmp/before vmatcher-t-opt-fp32``) imports vmatcher_hloc from that checkout
+in its worker (``PYTHONPATH=<checkout>`` does so for every worker); the VMatcher workers speak both the current
+API (``load_model(variant, weights)``) and the older one (``load_model(name, weights=None)``, None meaning
+shipped, else random), see ``load_vmatcher``.
 
 On a GPU (fp16 autocast; mamba_ssm's kernels when installed), 640x480 and 1184 px:
 
@@ -176,7 +178,7 @@ def build(config: str, weights: str | None, device: str = "cpu"):
         def run(a, b):
             return len(matcher.match_tensors(a, b)["scores"])
 
-        return run, f"{matcher_label(matcher)}, thr={'default' if thr is None else thr}"
+        return run, f"{matcher_label(matcher)}, thr={'default' if thr is None else thr}, {package_label()}"
 
     dtype = getattr(torch, DTYPES[precision]) if DTYPES[precision] else None
     autocast = torch.autocast(device, dtype=dtype or torch.float32, enabled=dtype is not None)
@@ -218,6 +220,9 @@ def build(config: str, weights: str | None, device: str = "cpu"):
 def worker(conn, config: str, weights: str | None, threads: int, image0, image1, device: str = "cpu") -> None:
     """Build ``config``; then on "run" match the pair once and answer (seconds, matches), on "stop" answer
     the peak RSS in MB (on CUDA: the peak of allocated GPU memory). Failures are answered as ("error", message)."""
+    config, _, checkout = config.partition("@")
+    if checkout:  # this worker times the package of another checkout
+        sys.path.insert(0, str(Path(checkout).resolve()))
     import torch
 
     torch.set_num_threads(threads)

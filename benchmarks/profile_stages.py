@@ -73,6 +73,10 @@ class StageLabels:
             self._wrap(block, block.kind)
         for name in ("coarse_matching", "fine_preprocess", "fine_matching"):
             self._wrap(getattr(net, name), name)
+        self.methods = []
+        for method in ("half_maps", "windows"):  # the blocked inference path calls these, not forward
+            if hasattr(net.fine_preprocess, method):
+                self._wrap_method(net.fine_preprocess, method, "fine_preprocess")
         self.scan = mamba.selective_scan
 
         def labelled_scan(*args, **kwargs):
@@ -92,9 +96,21 @@ class StageLabels:
 
         self.handles += [module.register_forward_pre_hook(enter), module.register_forward_hook(leave)]
 
+    def _wrap_method(self, obj: object, method: str, label: str) -> None:
+        original = getattr(obj, method)
+
+        def labelled(*args, **kwargs):
+            with torch.profiler.record_function(label):
+                return original(*args, **kwargs)
+
+        setattr(obj, method, labelled)
+        self.methods.append((obj, method))
+
     def remove(self) -> None:
         for h in self.handles:
             h.remove()
+        for obj, method in self.methods:
+            delattr(obj, method)  # the class's method again
         mamba.selective_scan = self.scan
 
 

@@ -100,8 +100,8 @@ def test_intermediates_T() -> None:
     for i, block in enumerate(net.vim_layers):
         block.register_forward_hook(keep(f"block{i}"))
     net.fine_preprocess.register_forward_hook(keep("fine"))
-    with torch.no_grad():
-        out = net(inputs["same/image0"], inputs["same/image1"])
+    with torch.no_grad():  # the fine matrices: the path that builds every window at once (the hook sees them)
+        out = net(inputs["same/image0"], inputs["same/image1"], return_fine_matrices=True)
     check_outputs(out, expected, "same", "full")
 
     feats = seen["backbone"]  # same-size images run as one batch of two

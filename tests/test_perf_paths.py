@@ -490,3 +490,23 @@ def test_fused_onednn_convs_never_run_where_a_weight_needs_its_gradient() -> Non
         conv.zero_grad()
         plain().square().sum().backward()
         torch.testing.assert_close(got, conv.weight.grad)
+
+
+@pytest.mark.parametrize("subpixel", ["reference", "softargmax"])
+def test_fine_stage_in_blocks_equals_all_windows_at_once(subpixel: str) -> None:
+    """Inference runs the fine stage ``fine_matching.block`` matches at a time (windows, then their matching);
+    with blocks of 7 (many blocks, a short last one) the keypoints are those of the path that builds every
+    window at once (``return_fine_matrices=True``), for both sub-pixel modes and per-match scales."""
+    inputs = torch.load(FIXTURES / "parity_T" / "inputs.pt", weights_only=True)
+    matcher = load_model("vmatcher-t", weights=FIXTURES / "parity_T" / "vmatcher_T_random.ckpt", device="cpu",
+                         precision="fp32", thr=0.0, fp16matmul=False, subpixel=subpixel)
+    net = matcher.net
+    net.fine_matching.block = 7
+    image0, image1 = inputs["diff/image0"], inputs["diff/image1"]
+    scale = torch.tensor([[1.5, 2.0]])
+    with torch.inference_mode():
+        blocked = net(image0, image1, scale0=scale, scale1=scale, return_conf_matrix=False)
+        whole = net(image0, image1, scale0=scale, scale1=scale, return_conf_matrix=False, return_fine_matrices=True)
+    assert len(blocked["mkpts0_f"]) > 3 * net.fine_matching.block and len(blocked["mkpts0_f"]) % 7
+    for key in ("mkpts0_c", "mkpts1_c", "mkpts0_f", "mkpts1_f", "idx_l", "idx_r"):
+        torch.testing.assert_close(blocked[key], whole[key], rtol=0, atol=1e-4, msg=key)

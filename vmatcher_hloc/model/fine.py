@@ -169,15 +169,27 @@ class FinePreprocess(nn.Module):
                 hw0_c: GridSize, hw1_c: GridSize, b_ids: torch.Tensor, i_ids: torch.Tensor,
                 j_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Coarse tokens (already /16) + backbone taps -> windows (M, 64, C) and (M, 100, C)."""
-        w = self.window
-        channels = self.layer1_outconv2[-1].out_channels
         if len(b_ids) == 0:
-            empty = feat_c0.new_empty(0, w * w, channels)
-            return empty, empty.clone()
+            return self.windows(feat_c0, feat_c0, hw0_c, hw1_c, b_ids, i_ids, j_ids)
+        half0, half1 = self.half_maps(feat_c0, feat_c1, feats_x2, feats_x1, hw0_c, hw1_c)
+        return self.windows(half0, half1, hw0_c, hw1_c, b_ids, i_ids, j_ids)
+
+    def half_maps(self, feat_c0: torch.Tensor, feat_c1: torch.Tensor, feats_x2: tuple, feats_x1: tuple,
+                  hw0_c: GridSize, hw1_c: GridSize) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both images' :meth:`half_map` from their coarse tokens (already /16) and backbone taps."""
         # one image at a time, not map_pair's batch: the batched half-resolution maps exceed glibc's mmap
         # threshold and come back as fresh, page-faulting memory in every call
-        half0, half1 = (self.half_map(tokens_to_map(feat_c, hw_c), x2, x1) for feat_c, hw_c, x2, x1
-                        in ((feat_c0, hw0_c, feats_x2[0], feats_x1[0]), (feat_c1, hw1_c, feats_x2[1], feats_x1[1])))
+        return tuple(self.half_map(tokens_to_map(feat_c, hw_c), x2, x1) for feat_c, hw_c, x2, x1
+                     in ((feat_c0, hw0_c, feats_x2[0], feats_x1[0]), (feat_c1, hw1_c, feats_x2[1], feats_x1[1])))
+
+    def windows(self, half0: torch.Tensor, half1: torch.Tensor, hw0_c: GridSize, hw1_c: GridSize,
+                b_ids: torch.Tensor, i_ids: torch.Tensor, j_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The matches' windows of the full-resolution maps: (M, W*W, C) of image 0, (M, (W+2)^2, C) of image 1."""
+        w = self.window
+        if len(b_ids) == 0:
+            channels = self.layer1_outconv2[-1].out_channels
+            empty = half0.new_empty(0, w * w, channels)
+            return empty, half0.new_empty(0, (w + 2) ** 2, channels)
         stride = 2 * half0.shape[2] // hw0_c[0]
         win0 = upsampled_windows(half0, b_ids, i_ids, hw0_c[1], w, stride, pad=0)
         win1 = upsampled_windows(half1, b_ids, j_ids, hw1_c[1], w + 2, stride, pad=1)

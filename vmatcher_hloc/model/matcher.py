@@ -13,7 +13,7 @@ from ..config import VMatcherConfig
 from .backbone import VGGBackbone
 from .blocks import RMSNorm, build_blocks, run_blocks
 from .coarse import CoarseMatching
-from .common import GridSize, map_pair, map_to_tokens
+from .common import GridSize, map_pair, map_to_tokens, needs_grad
 from .fine import FineMatching, FinePreprocess
 
 
@@ -50,6 +50,11 @@ def _nan_to_zero(x: torch.Tensor) -> torch.Tensor:
     if torch.isfinite(x.sum()) or not torch.isnan(x).any():
         return x
     return torch.nan_to_num(x, nan=0.0, posinf=torch.inf, neginf=-torch.inf)
+
+
+def _rows(x: torch.Tensor | float, start: int, count: int) -> torch.Tensor | float:
+    """Rows [start, start + count) of a per-match tensor; a float scale as it is."""
+    return x[start:start + count] if isinstance(x, torch.Tensor) else x
 
 
 class VMatcher(nn.Module):
@@ -122,17 +127,41 @@ class VMatcher(nn.Module):
         feat_c0, feat_c1 = data.pop("feat_c0"), data.pop("feat_c1")
         data.update(self.coarse_matching(feat_c0, feat_c1, data["hw0_i"], data["hw0_c"], data["hw1_c"],
                                          scale0, scale1, return_conf_matrix))
-        data["feat_c0"], data["feat_c1"] = feat_c0, feat_c1
-        win0, win1 = self.fine_windows(data, data["b_ids"], data["i_ids"], data["j_ids"])
-        for key in ("feat_c0", "feat_c1", "feats_x2", "feats_x1"):
-            del data[key]
         fine_scale = data["hw0_i"][0] / data["hw0_f"][0]
         s0 = fine_scale * scale0[data["b_ids"]] if scale0 is not None else fine_scale
         s1 = fine_scale * scale1[data["b_ids"]] if scale1 is not None else fine_scale
-        data.update(self.fine_matching(win0, win1, data["mkpts0_c"], data["mkpts1_c"], s0, s1,
-                                       return_matrices=return_fine_matrices))
+        if return_fine_matrices or needs_grad(feat_c0, feat_c1):
+            data["feat_c0"], data["feat_c1"] = feat_c0, feat_c1
+            win0, win1 = self.fine_windows(data, data["b_ids"], data["i_ids"], data["j_ids"])
+            data.update(self.fine_matching(win0, win1, data["mkpts0_c"], data["mkpts1_c"], s0, s1,
+                                           return_matrices=return_fine_matrices))
+        else:
+            data.update(self._fine_in_blocks(data, feat_c0, feat_c1, s0, s1))
+        for key in ("feat_c0", "feat_c1", "feats_x2", "feats_x1"):
+            data.pop(key, None)
         data["W"] = self.config.fine.fine_window_size
         return data
+
+    def _fine_in_blocks(self, data: dict, feat_c0: torch.Tensor, feat_c1: torch.Tensor,
+                        s0: torch.Tensor | float, s1: torch.Tensor | float) -> dict[str, torch.Tensor]:
+        """Inference: the fine stage ``fine_matching.block`` matches at a time (windows, then their matching),
+        with the same results as all at once; the windows of all matches (~400 MB at 1024 px) are never
+        held, and each block's are matched while they are still in cache."""
+        scale = feat_c0.shape[-1] ** 0.5  # coarse features are divided by sqrt(256) first (upstream)
+        half0, half1 = self.fine_preprocess.half_maps(feat_c0 / scale, feat_c1 / scale, data["feats_x2"],
+                                                      data["feats_x1"], data["hw0_c"], data["hw1_c"])
+        del data["feats_x2"], data["feats_x1"]
+        step = self.fine_matching.block
+        parts = []
+        for k in range(0, max(len(data["b_ids"]), 1), step):
+            ids = {key: data[key][k:k + step] for key in ("b_ids", "i_ids", "j_ids", "mkpts0_c", "mkpts1_c")}
+            win0, win1 = self.fine_preprocess.windows(half0, half1, data["hw0_c"], data["hw1_c"], ids["b_ids"],
+                                                      ids["i_ids"], ids["j_ids"])
+            if self.config.replace_nan:
+                win0, win1 = _nan_to_zero(win0), _nan_to_zero(win1)
+            parts.append(self.fine_matching(win0, win1, ids["mkpts0_c"], ids["mkpts1_c"], _rows(s0, k, step),
+                                            _rows(s1, k, step), return_matrices=False))
+        return {key: torch.cat([p[key] for p in parts]) for key in parts[0]}
 
     def fuse(self) -> "VMatcher":
         """Fold the backbone and fine-preprocess BNs into their convs for inference (exact up to rounding)."""
