@@ -73,7 +73,8 @@ def main() -> None:
     parser.add_argument("--variant", default="T")
     parser.add_argument("--weights", default="shipped", help="official, shipped or a checkpoint path")
     parser.add_argument("--resize-max", type=int, default=1024)
-    parser.add_argument("--conf", default="vmatcher_mapping", help="hloc-style conf (default: the one `vmatcher-hloc map` uses)")
+    parser.add_argument("--conf", default="vmatcher_mapping",
+                        help="hloc-style conf (default: the one `vmatcher-hloc map` uses)")
     parser.add_argument("--skip-sift", action="store_true")
     args = parser.parse_args()
     rows, results = [], {}

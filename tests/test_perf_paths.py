@@ -506,7 +506,8 @@ def test_fine_stage_in_blocks_equals_all_windows_at_once(subpixel: str) -> None:
     scale = torch.tensor([[1.5, 2.0]])
     with torch.inference_mode():
         blocked = net(image0, image1, scale0=scale, scale1=scale, return_conf_matrix=False)
-        whole = net(image0, image1, scale0=scale, scale1=scale, return_conf_matrix=False, return_fine_matrices=True)
+        whole = net(image0, image1, scale0=scale, scale1=scale, return_conf_matrix=False,
+                    return_fine_matrices=True)
     assert len(blocked["mkpts0_f"]) > 3 * net.fine_matching.block and len(blocked["mkpts0_f"]) % 7
     for key in ("mkpts0_c", "mkpts1_c", "mkpts0_f", "mkpts1_f", "idx_l", "idx_r"):
         torch.testing.assert_close(blocked[key], whole[key], rtol=0, atol=1e-4, msg=key)

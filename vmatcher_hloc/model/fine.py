@@ -282,9 +282,9 @@ class FineMatching(nn.Module):
     def _stage1_blocks(self, win0: torch.Tensor, win1: torch.Tensor,
                        with_ff: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Inference: the stage-1 argmax (M,) of conf_matrix_f, built ``block`` matches at a time, and (with
-        ``with_ff``) the one row of sim_matrix_ff that stage 2 reads, (M, 1, (W+2)^2); neither matrix is kept. The products
-        run in fp32 even under bf16 autocast: bf16-rounded pixel similarities flip many stage-1 argmaxes,
-        and these products are a small part of the forward."""
+        ``with_ff``) the one row of sim_matrix_ff that stage 2 reads, (M, 1, (W+2)^2); neither matrix is
+        kept. The products run in fp32 even under bf16 autocast: bf16-rounded pixel similarities flip many
+        stage-1 argmaxes, and these products are a small part of the forward."""
         d = self.cfg.local_regress_slicedim
         kernel = kernels.applies("fine", win0, win1) is not None
         with torch.autocast(win0.device.type, enabled=False):
