@@ -511,3 +511,38 @@ def test_fine_stage_in_blocks_equals_all_windows_at_once(subpixel: str) -> None:
     assert len(blocked["mkpts0_f"]) > 3 * net.fine_matching.block and len(blocked["mkpts0_f"]) % 7
     for key in ("mkpts0_c", "mkpts1_c", "mkpts0_f", "mkpts1_f", "idx_l", "idx_r"):
         torch.testing.assert_close(blocked[key], whole[key], rtol=0, atol=1e-4, msg=key)
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+def test_coarse_kernel_one_pass_equals_torch_and_falls_back(monkeypatch, caplog, fresh_kernels) -> None:
+    """Full mode's one-pass selection takes each block's log-normalisers and candidates from the "coarse"
+    backend: the same matches as the PyTorch path (confidences within float32 rounding of the sums); when
+    the column kernel fails, torch folds that block's columns instead and the matches stay the same."""
+    from vmatcher_hloc.model import _coarse_numba
+
+    g = torch.Generator().manual_seed(3)
+    f0 = torch.randn(1, 500, 256, generator=g) * 0.8
+    f1 = f0[:, torch.randperm(500, generator=g)[:450]] + 0.5 * torch.randn(1, 450, 256, generator=g)
+    f1[:, 5] = f1[:, 17]  # ties in rows
+    cm = CoarseMatching(CoarseMatchingConfig(thr=0.1), chunk_rows=64)
+    hw0, hw1 = (20, 25), (18, 25)
+    spy = KernelCalls(monkeypatch)
+    with torch.inference_mode():
+        new = cm.select_chunked(f0, f1, hw0, hw1)
+        blocks = math.ceil(500 / 64)
+        assert spy.count("coarse", "row_candidates") == blocks == spy.count("coarse", "column_logsumexp")
+        with kernels.use("torch"):
+            ref = cm.select_chunked(f0, f1, hw0, hw1)
+        assert spy.count("coarse", "row_candidates") == blocks and len(ref["i_ids"]) > 50
+
+        def broken(*args):
+            raise RuntimeError("Failed in nopython mode pipeline")
+
+        monkeypatch.setattr(_coarse_numba, "column_logsumexp", broken)
+        with caplog.at_level("WARNING"):
+            fallback = cm.select_chunked(f0, f1, hw0, hw1)
+    assert "the kernel column_logsumexp failed" in caplog.text and kernels.module("coarse") is None
+    for got in (new, fallback):
+        for key in ("b_ids", "i_ids", "j_ids"):
+            assert torch.equal(got[key], ref[key]), key
+        torch.testing.assert_close(got["mconf"], ref["mconf"], rtol=1e-5, atol=1e-10)

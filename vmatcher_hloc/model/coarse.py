@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from ..config import CoarseMatchingConfig
+from . import kernels
 from .common import GridSize
 
 
@@ -32,6 +33,9 @@ def cell_coordinates(ids: torch.Tensor, hw: GridSize, scale: float | torch.Tenso
 # CPU exp computes many times slower (most logits of a row lie far below its maximum). The clamped terms are
 # < 1.7e-38 next to the maximum's exp(0) = 1, so the sums (and logsumexps) come out the same.
 EXP_FLOOR = -87.0
+# the running column maximum before any block in the "coarse" kernel: finite (the kernel assumes no
+# infinities), and exp(it - x) is 0 for any logit x
+NO_COLUMN_MAX = -3.0e38
 # full mode at thresholds from here on selects in one pass over the logits (CoarseMatching._select_full_one_pass)
 ONE_PASS_MIN_THR = 0.01
 
@@ -66,6 +70,37 @@ class _OnlineLogSumExp:
 
     def result(self) -> torch.Tensor:
         return self.sum.log() + self.max
+
+
+def _block_stats_kernel(sim: torch.Tensor, log_floor: float,
+                        col_lse: _OnlineLogSumExp) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """One block of the full-mode one-pass selection by the "coarse" backend: folds its columns into
+    ``col_lse`` and returns (row_lse, i, j) of its candidates (entries >= row_lse + log_floor, in (i, j)
+    order), one pass per row and per column instead of torch's six; None where the backend does not apply
+    (then nothing was folded)."""
+    if sim.dtype != torch.float32 or not sim.is_contiguous() or kernels.applies("coarse", sim) is None:
+        return None
+    rows, cols = sim.shape
+    threads = torch.get_num_threads()
+    room = int(math.exp(-log_floor)) + 2  # at most 1 / (thr e^-0.001) entries of a row reach the floor
+    row_lse = torch.empty(rows)
+    cand_j = torch.empty(rows, room, dtype=torch.long)
+    cand_n = torch.empty(rows, dtype=torch.long)
+    if not kernels.run("coarse", "row_candidates", sim.numpy(), log_floor, row_lse.numpy(), cand_j.numpy(),
+                       cand_n.numpy(), threads):
+        return None
+    if int(cand_n.max()) > room:  # cannot happen for a finite row; the torch path decides then
+        return None
+    # the kernel folds into copies: a failure leaves col_lse as it was, for torch to fold this block
+    col_max = torch.full((cols,), NO_COLUMN_MAX) if col_lse.max is None else col_lse.max.clone()
+    col_sum = torch.zeros(cols) if col_lse.sum is None else col_lse.sum.clone()
+    if kernels.run("coarse", "column_logsumexp", sim.numpy(), col_max.numpy(), col_sum.numpy(), threads):
+        col_lse.max, col_lse.sum = col_max, col_sum
+    else:
+        col_lse.update(sim)
+    keep = torch.arange(room)[None, :] < cand_n[:, None]
+    i, slot = keep.nonzero(as_tuple=True)
+    return row_lse, i, cand_j[i, slot]
 
 
 class CoarseMatching(nn.Module):
@@ -234,9 +269,12 @@ class CoarseMatching(nn.Module):
         found: list[tuple[torch.Tensor, ...]] = []
         for start in range(0, f0.shape[1], self.chunk_rows):
             sim = self._product(f0[:, start:start + self.chunk_rows], f1)[0]
-            col_lse.update(sim)
-            row_lse = _logsumexp_rows(sim)
-            i, j = (sim >= (row_lse + log_floor)[:, None]).nonzero(as_tuple=True)  # in (i, j) order
+            if (stats := _block_stats_kernel(sim, log_floor, col_lse)) is not None:
+                row_lse, i, j = stats
+            else:
+                col_lse.update(sim)
+                row_lse = _logsumexp_rows(sim)
+                i, j = (sim >= (row_lse + log_floor)[:, None]).nonzero(as_tuple=True)  # in (i, j) order
             found.append((i + start, j, sim[i, j], row_lse[i]))
         i, j, sim, row_lse = (torch.cat(parts) for parts in zip(*found))
         col_norm = col_lse.result()[j]

@@ -45,6 +45,8 @@ BACKENDS: dict[str, Backend] = {b.name: b for b in (
             "the PyTorch 'chunked' scan", "cuda", backward=True),
     Backend("fine", f"{__package__}._fine_numba", "fine windows and stage-1 argmax (numba)",
             "the PyTorch path", "cpu", backward=False),
+    Backend("coarse", f"{__package__}._coarse_numba", "full-mode coarse log-normalisers and candidates (numba)",
+            "the PyTorch path", "cpu", backward=False),
     Backend("onednn", "torch", "conv + activation / + sum and the Mamba depthwise conv + SiLU as single oneDNN "
             "kernels (post-ops: one pass less over each output)", "separate PyTorch ops", "cpu", backward=False),
 )}
