@@ -266,3 +266,30 @@ def test_disparity_errors() -> None:
     err = disparity_errors(k0, k1, disparity)
     np.testing.assert_allclose(err[:2], [0.0, 2.0])
     assert np.isnan(err[2])  # invalid GT disparity
+
+
+def test_backbone_cache_gives_the_same_matches_and_stays_bounded() -> None:
+    """Matching pairs that share images with ``backbone_cache_mb``: the same keypoints and scores as without
+    (bit for bit), one backbone run per distinct image, and never more cached than the bound."""
+    from vmatcher_hloc import load_model
+
+    g = torch.Generator().manual_seed(0)
+    base = torch.rand(1, 1, 96, 128, generator=g)
+    images = [base, base.roll(3, -1), base.roll(-5, -2), base.flip(-1)]
+    pairs = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+    plain = load_model("T", weights=T_CKPT, device="cpu", precision="fp32", thr=0.0)
+    cached = load_model("T", weights=T_CKPT, device="cpu", precision="fp32", thr=0.0, backbone_cache_mb=64)
+    assert plain.backbone_cache is None
+    for i, j in pairs:
+        ref, got = (m.match_tensors(images[i], images[j]) for m in (plain, cached))
+        assert len(ref["scores"]) > 20
+        for key in ("keypoints0", "keypoints1", "scores"):
+            assert torch.equal(ref[key], got[key]), (i, j, key)
+    cache = cached.backbone_cache
+    assert (cache.misses, cache.hits) == (4, 2 * len(pairs) - 4)
+    per_image = cache.bytes // 4
+    small = load_model("T", weights=T_CKPT, device="cpu", precision="fp32", thr=0.0,
+                       backbone_cache_mb=2.5 * per_image / 2 ** 20)  # room for two images
+    for i, j in pairs:
+        small.match_tensors(images[i], images[j])
+        assert small.backbone_cache.bytes <= small.backbone_cache.max_bytes and len(small.backbone_cache.entries) <= 2

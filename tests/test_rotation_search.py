@@ -243,6 +243,7 @@ def test_fingerprint_follows_rotations(tmp_path) -> None:
     off = fingerprint(conf, tmp_path)
     legacy = get_conf("vmatcher")
     del legacy["model"]["rotations"]  # a conf written before the key existed
+    del legacy["model"]["backbone_cache_mb"]  # (speed only: never part of the fingerprint)
     variants = {}
     for rotations in (None, [0], [0, 90, 180, 270], [270, 180, 90, 0, -90], [0, 180]):
         conf["model"]["rotations"] = rotations

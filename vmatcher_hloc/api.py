@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import time
+from collections import OrderedDict
 from contextlib import contextmanager, nullcontext
 from typing import Any, Iterator, Sequence
 
@@ -61,6 +63,41 @@ def confidence(mconf: torch.Tensor, opt: bool, thr: float) -> torch.Tensor:
     return torch.sigmoid(mconf - thr) if opt else mconf
 
 
+class BackboneCache:
+    """The backbone outputs of recently matched images, by image content (a BLAKE2 digest of the input
+    tensor), least recently used first out, at most ``max_mb`` MB. The backbone sees one image, the rest of
+    the network the pair: matching over many pairs meets each image in many of them (every image is in 9 of
+    the 45 exhaustive pairs of 10 images). Outputs are the same bits as without the cache (the backbone runs
+    each image alone, and batching two images does not change its results)."""
+
+    def __init__(self, max_mb: float):
+        self.max_bytes = int(max_mb * 2 ** 20)
+        self.entries: OrderedDict[tuple, dict[str, torch.Tensor]] = OrderedDict()
+        self.bytes = self.hits = self.misses = 0
+
+    @staticmethod
+    def _nbytes(feats: dict[str, torch.Tensor]) -> int:
+        return sum(t.numel() * t.element_size() for t in feats.values())
+
+    def features(self, backbone: torch.nn.Module, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``backbone(image)`` for a (1, 1, H, W) CPU image, from the cache when this image was seen."""
+        digest = hashlib.blake2b(image.contiguous().numpy().data, digest_size=16).digest()
+        key = (tuple(image.shape), str(image.dtype), torch.is_autocast_enabled("cpu"), digest)
+        if (feats := self.entries.get(key)) is not None:
+            self.entries.move_to_end(key)
+            self.hits += 1
+            return feats
+        self.misses += 1
+        feats = backbone(image)
+        size = self._nbytes(feats)
+        if size <= self.max_bytes:
+            self.entries[key] = feats
+            self.bytes += size
+            while self.bytes > self.max_bytes:
+                self.bytes -= self._nbytes(self.entries.popitem(last=False)[1])
+        return feats
+
+
 class Matcher:
     """A ready-to-use VMatcher: eval mode, BN fused, on its device, with its precision policy.
 
@@ -68,12 +105,14 @@ class Matcher:
     are in original-image pixels (hloc's convention, see :mod:`vmatcher_hloc.images`); image 0's keypoints
     lie on its pixel lattice, image 1's are refined to sub-pixel precision. ``rotations``: the turns of image 1
     searched by :meth:`match_tensors` (:func:`~vmatcher_hloc.rotation.parse_rotations`; ``(0,)``: off).
+    ``backbone_cache_mb`` > 0 keeps recent images' backbone outputs (:class:`BackboneCache`, CPU only).
     """
 
     def __init__(self, net: VMatcher, device: torch.device, precision: str, variant: str, weights: str,
-                 rotations: Sequence[int] | None = None):
+                 rotations: Sequence[int] | None = None, backbone_cache_mb: float = 0):
         self.net, self.device, self.precision, self.variant, self.weights = net, device, precision, variant, weights
         self.rotations = parse_rotations(rotations)
+        self.backbone_cache = BackboneCache(backbone_cache_mb) if backbone_cache_mb > 0 else None
 
     @property
     def opt(self) -> bool:
@@ -93,7 +132,10 @@ class Matcher:
         image0 = image0.to(self.device, torch.float32).contiguous(memory_format=fmt)
         image1 = image1.to(self.device, torch.float32).contiguous(memory_format=fmt)
         with exact_fp32_matmuls(self.device, self.precision), self.autocast():
-            return self.net(image0, image1, return_conf_matrix=return_conf_matrix)
+            features = None
+            if self.backbone_cache is not None and self.device.type == "cpu":
+                features = tuple(self.backbone_cache.features(self.net.backbone, x) for x in (image0, image1))
+            return self.net(image0, image1, return_conf_matrix=return_conf_matrix, features=features)
 
     def match_tensors(self, image0: torch.Tensor, image1: torch.Tensor) -> dict[str, Any]:
         """(1, 1, H, W) tensors in [0, 1] (H, W multiples of 8) -> ``keypoints0``, ``keypoints1`` in those
@@ -161,7 +203,7 @@ def _describe(image: ImageLike, default: str) -> str:
 
 def load_model(variant: str | None = None, weights: str | os.PathLike = DEFAULT_WEIGHTS, device: str = "auto",
                precision: str = "auto", opt: bool = False, fuse: bool = True,
-               rotations: Sequence[int] | None = None, **overrides: Any) -> Matcher:
+               rotations: Sequence[int] | None = None, backbone_cache_mb: float = 0, **overrides: Any) -> Matcher:
     """Build a VMatcher variant (``"B"``, ``"T"``, ``"B-Bi"``, ``"T-Bi"``) and load its weights.
 
     ``variant=None``: the variant of the checkpoint when ``weights`` is a path, else ``"B"`` (the paper's).
@@ -171,6 +213,8 @@ def load_model(variant: str | None = None, weights: str | os.PathLike = DEFAULT_
     or a bare state_dict), or ``"random"`` (random initialisation, for timing). ``opt`` selects Opt
     matching. ``rotations`` (e.g. ``[0, 90, 180, 270]``, multiples of 90; default off) turns on test-time
     rotation search: each pair costs one forward per angle (:meth:`Matcher.match_tensors`).
+    ``backbone_cache_mb`` (default 0: off) keeps the backbone outputs of the most recent images up to that
+    many MB (~90 MB per 1024x768 image), for matching many pairs that share images; results do not change.
     ``overrides`` set config fields by name, e.g. ``thr=0.0, border_rm=0``. Weights written by
     this project's trainer record their sub-pixel refinement (``subpixel``), which applies unless
     overridden (``subpixel=None`` counts as not overridden).
@@ -206,7 +250,7 @@ def load_model(variant: str | None = None, weights: str | os.PathLike = DEFAULT_
         net.fuse()
     net.to(dev)
     net.to(memory_format=channels_last_pays(dev, prec))
-    return Matcher(net, dev, prec, spec.variant, source, rotations)
+    return Matcher(net, dev, prec, spec.variant, source, rotations, backbone_cache_mb)
 
 
 def load_model_from_checkpoint(path: str | os.PathLike, **kwargs: Any) -> Matcher:

@@ -42,6 +42,8 @@ DEFAULT_MODEL_CONF: dict[str, Any] = {
     "rotations": None,              # rotation search, e.g. [0, 90, 180, 270]: image1 also matched turned by each
                                     # angle (multiples of 90), the turn with most RANSAC inliers kept; costs one
                                     # forward per angle. None: off
+    "backbone_cache_mb": 1024,      # keep recent images' backbone outputs (CPU; ~90 MB per 1024 px image):
+                                    # each image is in many pairs. Same results; 0: off
 }
 
 _BASE = {

@@ -79,9 +79,9 @@ def fingerprint(conf: dict, image_dir: Path) -> str:
     """What the raw dense matches depend on: model, preprocessing and the image folder.
 
     ``rotations`` enters in its normalised form and only when a search is on, so equivalent lists agree and
-    staging written before the key existed still resumes.
+    staging written before the key existed still resumes; ``backbone_cache_mb`` changes speed, not matches.
     """
-    model = {k: v for k, v in conf["model"].items() if k != "rotations"}
+    model = {k: v for k, v in conf["model"].items() if k not in ("rotations", "backbone_cache_mb")}
     rotations = parse_rotations(conf["model"].get("rotations"))
     if rotations != (0,):
         model["rotations"] = list(rotations)

@@ -113,7 +113,8 @@ class VMatcherDense(torch.nn.Module):
         self.matcher = load_model(self.conf["variant"], self.conf["weights"], device=self.conf["device"] or "auto",
                                   precision=self.conf["precision"] or "auto",
                                   opt=bool(self.conf.get("opt")), subpixel=self.conf.get("subpixel"),
-                                  rotations=self.conf.get("rotations"), **overrides)
+                                  rotations=self.conf.get("rotations"),
+                                  backbone_cache_mb=self.conf.get("backbone_cache_mb") or 0, **overrides)
         self.net = self.matcher.net  # registered so that .to(device) / .eval() reach the network
 
     @staticmethod

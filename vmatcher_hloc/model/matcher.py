@@ -73,16 +73,17 @@ class VMatcher(nn.Module):
         self.fine_matching = FineMatching(config.fine)
 
     def encode(self, image0: torch.Tensor, image1: torch.Tensor, valid_hw0: GridSize | None = None,
-               valid_hw1: GridSize | None = None) -> dict:
+               valid_hw1: GridSize | None = None, features: tuple[dict, dict] | None = None) -> dict:
         """Backbone and layer stack -> coarse features after ``norm_f`` (fp32) and the fine backbone taps.
 
         ``valid_hw0``/``valid_hw1``: the coarse grid of the unpadded top-left region of zero-padded inputs
         (training on padded MegaDepth images): the stack then runs on that region only and its output is
         zero-padded back to the full grid, as the reference does when ``mask0``/``mask1`` are given.
+        ``features``: the two images' backbone outputs, when already computed (a cache of them).
         """
         for name, image in (("image0", image0), ("image1", image1)):
             check_image_size(image, name)
-        feats0, feats1 = map_pair(self.backbone, image0, image1)
+        feats0, feats1 = features if features is not None else map_pair(self.backbone, image0, image1)
         hw0_c, hw1_c = tuple(feats0["feats_c"].shape[2:]), tuple(feats1["feats_c"].shape[2:])
         valid0, valid1 = (_check_valid(v, hw, name) for v, hw, name in
                           ((valid_hw0, hw0_c, "valid_hw0"), (valid_hw1, hw1_c, "valid_hw1")))
@@ -114,16 +115,17 @@ class VMatcher(nn.Module):
 
     def forward(self, image0: torch.Tensor, image1: torch.Tensor, scale0: torch.Tensor | None = None,
                 scale1: torch.Tensor | None = None, return_conf_matrix: bool = True,
-                return_fine_matrices: bool = False) -> dict:
+                return_fine_matrices: bool = False, features: tuple[dict, dict] | None = None) -> dict:
         """Match a batch of image pairs (B, 1, H, W) in [0, 1]; H, W multiples of 8 (sizes may differ).
 
         ``scale0``/``scale1`` (B, 2) map keypoints to original pixels as upstream (x * scale).
         Final matches: ``mkpts0_f``, ``mkpts1_f`` (M, 2, x/y), ``mconf`` (M,), batch index ``m_bids``.
         ``return_conf_matrix=False`` skips the (B, L, S) ``conf_matrix`` (blockwise coarse matching, same
         matches; what inference uses). ``return_fine_matrices=True`` adds the fine stage's ``conf_matrix_f``
-        and ``sim_matrix_ff`` (same matches).
+        and ``sim_matrix_ff`` (same matches). ``features``: the backbone outputs of both images, when known
+        (:meth:`encode`).
         """
-        data = self.encode(image0, image1)
+        data = self.encode(image0, image1, features=features)
         feat_c0, feat_c1 = data.pop("feat_c0"), data.pop("feat_c1")
         data.update(self.coarse_matching(feat_c0, feat_c1, data["hw0_i"], data["hw0_c"], data["hw1_c"],
                                          scale0, scale1, return_conf_matrix))
