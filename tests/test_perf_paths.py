@@ -546,3 +546,52 @@ def test_coarse_kernel_one_pass_equals_torch_and_falls_back(monkeypatch, caplog,
         for key in ("b_ids", "i_ids", "j_ids"):
             assert torch.equal(got[key], ref[key]), key
         torch.testing.assert_close(got["mconf"], ref["mconf"], rtol=1e-5, atol=1e-10)
+
+
+def test_half_map_at_windows_equal_the_dense_map() -> None:
+    """The half-resolution convs on one crop per window give the dense map's windows (float32 rounding),
+    at the map's corners and edges too (its zero padding and up2 clamping), for a batch of two images."""
+    from vmatcher_hloc.model.fine import upsampled_windows
+
+    torch.manual_seed(0)
+    net = FinePreprocess().eval()
+    net.fuse()
+    hc, wc = 11, 14
+    feat_c, x2, x1 = (torch.randn(2, c, hc * k, wc * k) for c, k in ((256, 1), (128, 2), (64, 4)))
+    b = torch.tensor([0, 0, 1, 1, 1, 0, 1])
+    cells = torch.tensor([0, wc - 1, hc * wc - 1, (hc - 1) * wc, 5 * wc + 7, 3 * wc, 2 * wc + 1])
+    with torch.inference_mode():
+        dense = net.half_map(feat_c, x2, x1)
+        crops = net.half_map_at(feat_c, x2, x1, b, cells, wc, block=3)  # several blocks
+        for size, pad in ((8, 0), (10, 1)):
+            torch.testing.assert_close(upsampled_windows(crops, b, cells, wc, size, 8, pad),
+                                       upsampled_windows(dense, b, cells, wc, size, 8, pad), rtol=0, atol=1e-4)
+        assert float(crops.abs().sum()) < 0.5 * float(dense.abs().sum())  # only the windows' pixels computed
+
+
+def test_fine_crops_are_chosen_by_window_density(monkeypatch) -> None:
+    """Inference takes the crops where an image has few windows for its size (float32 CPU, no autocast, no
+    gradient); the keypoints are those of the dense map."""
+    from vmatcher_hloc.model import fine
+
+    x1 = torch.zeros(1, 64, 96, 128)
+    assert fine.crops_pay(x1, 96) and not fine.crops_pay(x1, 96 * 128 // fine.CROP_PIXELS_PER_WINDOW + 1)
+    assert not fine.crops_pay(x1, 0) and not fine.crops_pay(x1.bfloat16(), 10)
+    assert not fine.crops_pay(x1.requires_grad_(), 10)
+    with torch.autocast(**BF16):
+        assert not fine.crops_pay(torch.zeros(1, 64, 96, 128), 10)
+    inputs = torch.load(FIXTURES / "parity_T" / "inputs.pt", weights_only=True)
+    matcher = load_model("vmatcher-t", weights=FIXTURES / "parity_T" / "vmatcher_T_random.ckpt", device="cpu",
+                         precision="fp32", thr=0.0, fp16matmul=False)
+    calls = []
+    real = fine.FinePreprocess.half_map_at
+    monkeypatch.setattr(fine.FinePreprocess, "half_map_at", lambda *a, **k: (calls.append(1), real(*a, **k))[1])
+    out = {}
+    for name, pixels in (("crops", 1), ("dense", 10 ** 9)):
+        monkeypatch.setattr(fine, "CROP_PIXELS_PER_WINDOW", pixels)
+        out[name] = matcher.forward(inputs["diff/image0"], inputs["diff/image1"], return_conf_matrix=False)
+        assert len(calls) == 2  # both images by crops in the first run, none in the second
+    assert len(out["crops"]["mkpts0_f"]) > 20
+    for key in ("i_ids", "j_ids", "idx_l", "idx_r"):
+        assert torch.equal(out["crops"][key], out["dense"][key]), key
+    torch.testing.assert_close(out["crops"]["mkpts1_f"], out["dense"]["mkpts1_f"], rtol=0, atol=1e-3)

@@ -10,7 +10,7 @@ from torch import nn
 from ..config import FineMatchingConfig
 from .backbone import fuse_conv_bn
 from . import kernels
-from .common import GridSize, conv_act, conv_add, numpy_rows, tokens_to_map
+from .common import GridSize, conv_act, conv_add, needs_grad, numpy_rows, tokens_to_map
 
 
 def conv1x1(cin: int, cout: int) -> nn.Conv2d:
@@ -115,6 +115,22 @@ def upsampled_windows(half: torch.Tensor, b_ids: torch.Tensor, cell_ids: torch.T
     return windows.reshape(m, size * size, channels)
 
 
+# half_map_at instead of half_map where an image has at most one window per this many half-resolution pixels
+# (benchmarks/bench_fine_crops.py, 1024x768, 2-core fp32 CPU: 0.53-0.57x the dense time at 250-500 windows,
+# 0.74x at 128 pixels per window, break-even near 80)
+CROP_PIXELS_PER_WINDOW = 128
+
+
+def crops_pay(feats_x1: torch.Tensor, windows: int) -> bool:
+    """Whether :meth:`FinePreprocess.half_map_at` runs for ``windows`` windows on this (B, C, H/2, W/2) tap:
+    float32 inference on the CPU without autocast (its convs have no bf16 rounding policy), few windows."""
+    if feats_x1.device.type != "cpu" or feats_x1.dtype != torch.float32 or torch.is_autocast_enabled("cpu"):
+        return False
+    if needs_grad(feats_x1) or windows == 0:
+        return False
+    return windows * CROP_PIXELS_PER_WINDOW <= feats_x1.shape[0] * feats_x1.shape[2] * feats_x1.shape[3]
+
+
 def conv_float_output(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
     """``conv(x)``; where CPU autocast (or ``x``) is bf16 / fp16, the float32 conv of the operands rounded to
     that dtype, whose result is not rounded (the fine features' rounding moves stage-1 argmaxes)."""
@@ -161,6 +177,45 @@ class FinePreprocess(nn.Module):
         return conv_bn_leaky_conv(self.layer1_outconv2, conv_add(self.layer1_outconv, feats_x1, x2),
                                   float_output=True)
 
+    def half_map_at(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor,
+                    b_ids: torch.Tensor, cell_ids: torch.Tensor, grid_w: int, block: int = 256) -> torch.Tensor:
+        """:meth:`half_map` at the 6 x 6 half-resolution pixels the windows at these cells read, zeros
+        elsewhere (float32, no autocast). The quarter-resolution half runs dense; the half-resolution convs
+        run on one 10 x 10 crop per window (the 6 x 6 and the two 3x3 convs' margin), batched, with the map's
+        zero padding outside it: far fewer FLOPs when the windows are few (:data:`CROP_PIXELS_PER_WINDOW`)."""
+        y = conv_bn_leaky_conv(self.layer2_outconv2,
+                               conv_add(self.layer2_outconv, feats_x2, _up2(self.layer3_outconv(feat_c))))
+        height, width = feats_x1.shape[2:]
+        rows = torch.div(cell_ids, grid_w, rounding_mode="floor")
+        cols = cell_ids % grid_w
+        per_cell = width // grid_w  # half-resolution pixels per coarse cell
+        first_r, first_c = rows * per_cell - 3, cols * per_cell - 3  # crop = first .. first + 9
+        r_ids, r_w = _source_pixels(first_r, 10, y.shape[2])  # up2 sources, weight 0 outside the map
+        c_ids, c_w = _source_pixels(first_c, 10, y.shape[3])
+        y_hwc, x_hwc = y.permute(0, 2, 3, 1), feats_x1.permute(0, 2, 3, 1)
+        conv1, norm, act, conv2 = self.layer1_outconv2
+        out = feats_x1.new_zeros(feats_x1.shape[0], height, width, conv2.out_channels)
+        steps = torch.arange(10)
+        for k in range(0, len(cell_ids), block):
+            b, fr, fc = b_ids[k:k + block], first_r[k:k + block], first_c[k:k + block]
+            m = len(b)
+            up = sum((r_w[k:k + block, :, u, None, None] * c_w[k:k + block, None, :, v, None])
+                     * y_hwc[b[:, None, None], r_ids[k:k + block, :, None, u], c_ids[k:k + block, None, :, v]]
+                     for u in (0, 1) for v in (0, 1))  # (m, 10, 10, C): up2 of the quarter map on the crop
+            pr, pc = fr[:, None] + steps, fc[:, None] + steps  # (m, 10) crop rows / columns
+            inside = (((pr >= 0) & (pr < height))[:, :, None] & ((pc >= 0) & (pc < width))[:, None, :]).float()
+            taps = x_hwc[b[:, None, None], pr.clamp(0, height - 1)[:, :, None], pc.clamp(0, width - 1)[:, None, :]]
+            taps = taps * inside[..., None]
+            z = F.conv2d(taps.permute(0, 3, 1, 2), self.layer1_outconv.weight) + up.permute(0, 3, 1, 2)
+            hidden = act(norm(F.conv2d(z, conv1.weight, conv1.bias))) * inside[:, None, 1:-1, 1:-1]
+            patch = F.conv2d(hidden, conv2.weight, conv2.bias).permute(0, 2, 3, 1)  # (m, 6, 6, C): rows fr+2..
+            rows6 = pr[:, 2:8].clamp(0, height - 1)
+            cols6 = pc[:, 2:8].clamp(0, width - 1)
+            local_r, local_c = rows6 - (fr[:, None] + 2), cols6 - (fc[:, None] + 2)  # clamped pixels, in the patch
+            values = patch[torch.arange(m)[:, None, None], local_r[:, :, None], local_c[:, None, :]]
+            out[b[:, None, None], rows6[:, :, None], cols6[:, None, :]] = values
+        return out.permute(0, 3, 1, 2)
+
     def fine_map(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor) -> torch.Tensor:
         """The full-resolution fine map (B, 64, H, W) (the windows are taken without building it)."""
         return _up2(self.half_map(feat_c, feats_x2, feats_x1))
@@ -175,12 +230,22 @@ class FinePreprocess(nn.Module):
         return self.windows(half0, half1, hw0_c, hw1_c, b_ids, i_ids, j_ids)
 
     def half_maps(self, feat_c0: torch.Tensor, feat_c1: torch.Tensor, feats_x2: tuple, feats_x1: tuple,
-                  hw0_c: GridSize, hw1_c: GridSize) -> tuple[torch.Tensor, torch.Tensor]:
-        """Both images' :meth:`half_map` from their coarse tokens (already /16) and backbone taps."""
+                  hw0_c: GridSize, hw1_c: GridSize,
+                  cells: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, ...]:
+        """Both images' :meth:`half_map` from their coarse tokens (already /16) and backbone taps. Given the
+        matches' ``cells`` = (b_ids, i_ids, j_ids), an image with few windows for its size gets
+        :meth:`half_map_at` (the same values where the windows read, up to float32 rounding) instead."""
         # one image at a time, not map_pair's batch: the batched half-resolution maps exceed glibc's mmap
         # threshold and come back as fresh, page-faulting memory in every call
-        return tuple(self.half_map(tokens_to_map(feat_c, hw_c), x2, x1) for feat_c, hw_c, x2, x1
-                     in ((feat_c0, hw0_c, feats_x2[0], feats_x1[0]), (feat_c1, hw1_c, feats_x2[1], feats_x1[1])))
+        maps = []
+        for k, (feat_c, hw_c, x2, x1) in enumerate(((feat_c0, hw0_c, feats_x2[0], feats_x1[0]),
+                                                    (feat_c1, hw1_c, feats_x2[1], feats_x1[1]))):
+            grid = tokens_to_map(feat_c, hw_c)
+            if cells is not None and crops_pay(x1, len(cells[0])):
+                maps.append(self.half_map_at(grid, x2, x1, cells[0], cells[1 + k], hw_c[1]))
+            else:
+                maps.append(self.half_map(grid, x2, x1))
+        return tuple(maps)
 
     def windows(self, half0: torch.Tensor, half1: torch.Tensor, hw0_c: GridSize, hw1_c: GridSize,
                 b_ids: torch.Tensor, i_ids: torch.Tensor, j_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

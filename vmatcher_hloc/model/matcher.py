@@ -151,7 +151,8 @@ class VMatcher(nn.Module):
         held, and each block's are matched while they are still in cache."""
         scale = feat_c0.shape[-1] ** 0.5  # coarse features are divided by sqrt(256) first (upstream)
         half0, half1 = self.fine_preprocess.half_maps(feat_c0 / scale, feat_c1 / scale, data["feats_x2"],
-                                                      data["feats_x1"], data["hw0_c"], data["hw1_c"])
+                                                      data["feats_x1"], data["hw0_c"], data["hw1_c"],
+                                                      cells=(data["b_ids"], data["i_ids"], data["j_ids"]))
         del data["feats_x2"], data["feats_x1"]
         step = self.fine_matching.block
         parts = []
