@@ -6,6 +6,7 @@ import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -137,6 +138,24 @@ def timing_summary(seconds: list[float], matches: list[int]) -> dict[str, float]
     return {"pairs": len(seconds), "matches_mean": float(np.mean(matches)) if matches else 0.0,
             "match_s_mean": float(np.mean(seconds)) if seconds else 0.0,
             "match_s_median": float(np.median(seconds)) if seconds else 0.0}
+
+
+def read_matrix(path: Path, shape: tuple[int, ...], missing: str, kind: str) -> np.ndarray:
+    """The matrix of a text file (``np.loadtxt``) as ``shape``: EvaluationDataError ``missing`` when the file
+    is absent, or naming the file when it does not hold a ``kind``."""
+    if not path.is_file():
+        raise EvaluationDataError(missing)
+    try:
+        return np.loadtxt(path).reshape(shape)
+    except ValueError as err:
+        raise EvaluationDataError(f"{path}: not a {kind} ({err})") from None
+
+
+def check_estimators(estimators: Sequence[str], known: Sequence[str], kind: str) -> None:
+    """ValueError naming the first estimator not in ``known`` (``kind``: what they estimate)."""
+    for est in estimators:
+        if est not in known:
+            raise ValueError(f"unknown {kind} estimator {est!r}: one of {', '.join(known)}")
 
 
 def spread(items: Sequence[Any], count: int | None) -> list[Any]:

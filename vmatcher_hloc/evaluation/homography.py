@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .common import EvalImage, EvalResult, TimedMatchers, error_summary, group_aucs, progress, timing_summary
+from .common import (EvalImage, EvalResult, TimedMatchers, check_estimators, error_summary, group_aucs, progress,
+                     timing_summary)
 from .matchers import PairMatcher
 from .metrics import HOMOGRAPHY_METHODS, corner_error, estimate_homography, homography_inliers, top_k
 
@@ -41,9 +42,7 @@ def evaluate_homography_pairs(protocol: str, pairs: Sequence[HomographyPair], ma
     OpenCV path does (PoseLib's always use (0, 0) ... (w, h))."""
     if not pairs:
         raise ValueError(f"{protocol}: no pairs to evaluate")
-    for est in estimators:
-        if est not in HOMOGRAPHY_METHODS:
-            raise ValueError(f"unknown homography estimator {est!r}: one of {', '.join(HOMOGRAPHY_METHODS)}")
+    check_estimators(estimators, HOMOGRAPHY_METHODS, "homography")
     timed = TimedMatchers(matchers, warmup)
     names = list(matchers)
     errors = {m: {e: [] for e in estimators} for m in names}

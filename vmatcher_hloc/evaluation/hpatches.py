@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import EvalImage, EvalResult, EvaluationDataError, spread
+from .common import EvalImage, EvalResult, EvaluationDataError, read_matrix, spread
 from .homography import HomographyPair, evaluate_homography_pairs
 from .matchers import PairMatcher
 from .metrics import HOMOGRAPHY_METHODS
@@ -78,12 +78,8 @@ def hpatches_pairs(root: str | os.PathLike, ignore_sequences: Sequence[str] = IG
         ref = _image(seq, 1)
         for k in range(2, 7):
             h_file = seq / f"H_1_{k}"
-            if not h_file.is_file():
-                raise EvaluationDataError(f"HPatches sequence {seq}: homography file H_1_{k} not found")
-            try:
-                H = np.loadtxt(h_file).reshape(3, 3)
-            except ValueError as err:
-                raise EvaluationDataError(f"{h_file}: not a 3x3 homography ({err})") from None
+            H = read_matrix(h_file, (3, 3), f"HPatches sequence {seq}: homography file H_1_{k} not found",
+                            "3x3 homography")
             target = _image(seq, k)
 
             def load(ref=ref, target=target, H=H):

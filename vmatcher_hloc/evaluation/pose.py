@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .common import EvalImage, EvalResult, TimedMatchers, error_summary, group_aucs, progress, timing_summary
+from .common import (EvalImage, EvalResult, TimedMatchers, check_estimators, error_summary, group_aucs, progress,
+                     timing_summary)
 from .matchers import Matches, PairMatcher
 from .metrics import (RELATIVE_POSE_METHODS, epipolar_precision, essential_from_pose, estimate_relative_pose,
                       relative_pose_error, symmetric_epipolar_distance)
@@ -58,9 +59,7 @@ def evaluate_pose_pairs(protocol: str, pairs: Sequence[PosePair], matchers: Mapp
         raise ValueError(f"{protocol}: no pairs to evaluate")
     if eval_times < 1:
         raise ValueError(f"eval_times must be at least 1, got {eval_times}")
-    for est in estimators:
-        if est not in RELATIVE_POSE_METHODS:
-            raise ValueError(f"unknown relative pose estimator {est!r}: one of {', '.join(RELATIVE_POSE_METHODS)}")
+    check_estimators(estimators, RELATIVE_POSE_METHODS, "relative pose")
     timed = TimedMatchers(matchers, warmup)
     names = list(matchers)
     errors = {m: {e: [] for e in estimators} for m in names}

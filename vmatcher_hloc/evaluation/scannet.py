@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .common import EvalImage, EvalResult, EvaluationDataError, spread
+from .common import EvalImage, EvalResult, EvaluationDataError, read_matrix, spread
 from .matchers import PairMatcher
 from .metrics import RELATIVE_POSE_METHODS
 from .pose import PosePair, evaluate_pose_pairs
@@ -39,13 +39,7 @@ def _load_npz(path: Path, what: str) -> dict:
 
 def read_pose(path: Path) -> np.ndarray:
     """World-to-camera 4x4 from a ScanNet camera-to-world pose file."""
-    if not path.is_file():
-        raise EvaluationDataError(f"ScanNet pose file not found: {path}")
-    try:
-        cam_to_world = np.loadtxt(path).reshape(4, 4)
-    except ValueError as err:
-        raise EvaluationDataError(f"{path}: not a 4x4 pose ({err})") from None
-    return np.linalg.inv(cam_to_world)
+    return np.linalg.inv(read_matrix(path, (4, 4), f"ScanNet pose file not found: {path}", "4x4 pose"))
 
 
 def scannet_pairs(root: str | os.PathLike, pairs_npz: str | os.PathLike | None = None,
