@@ -310,3 +310,17 @@ def test_cli_match_pair_rotations(tmp_path, capsys) -> None:
     capsys.readouterr()
     code = cli.main(["match-pair", str(image), str(image), "--weights", str(T_CKPT), "--rotations", "45"])
     assert code == 2 and "45 is not a multiple of 90 degrees" in capsys.readouterr().err
+
+
+def test_cli_eval_rotations_reach_the_matcher(tmp_path) -> None:
+    out = tmp_path / "out"
+    code = cli.main(["eval", "homography-folder", "--images", "skimage:coffee", "--pairs", "1", "--size", "64",
+                     "--variant", "T", "--weights", "random", "--precision", "fp32", "--device", "cpu",
+                     "--estimators", "opencv", "--warmup", "0", "--baseline", "none", "--rotations", "0", "180",
+                     "--output", str(out)])
+    assert code == 0
+    data = json.loads((out / "results.json").read_text())
+    assert set(data["summary"]) == {"VMatcher-T-rot"} and "rotations=[0, 180]" in data["settings"]["model"]
+    code = cli.main(["eval", "homography-folder", "--images", "skimage:coffee", "--output", str(out),
+                     "--rotations", "30"])
+    assert code == 2

@@ -297,8 +297,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         overrides["thr"] = 5.0 if args.opt else 0.05
     if proto == "hpatches" and args.opt:
         overrides["border_rm"] = 0  # the reference's HPatches-Opt setting
-    matcher = model_from_args(args, **overrides)
-    label = f"VMatcher-{matcher.variant}{'-Opt' if matcher.opt else ''}"
+    matcher = model_from_args(args, rotations=args.rotations, **overrides)
+    search = "-rot" if len(matcher.rotations) > 1 else ""
+    label = f"VMatcher-{matcher.variant}{'-Opt' if matcher.opt else ''}{search}"
     matchers: dict[str, Any] = {label: E.VMatcherPairs(matcher)}
     if args.baseline == "sift":
         matchers["SIFT"] = E.SiftPairs()
@@ -353,6 +354,7 @@ def _add_eval_parser(subparsers: Any) -> None:
         if name in ("hpatches", "megadepth1500", "scannet1500"):
             e.add_argument("--data", type=Path, required=True, help="the benchmark's folder")
         add_model_arguments(e)
+        add_rotations_argument(e)
         e.add_argument("--thr", type=float, default=None,
                        help="coarse threshold (default: the protocol's; ScanNet 0.05, or 5 with --opt)")
         e.add_argument("--output", type=Path, required=True,
