@@ -595,3 +595,96 @@ def test_fine_crops_are_chosen_by_window_density(monkeypatch) -> None:
     for key in ("i_ids", "j_ids", "idx_l", "idx_r"):
         assert torch.equal(out["crops"][key], out["dense"][key]), key
     torch.testing.assert_close(out["crops"]["mkpts1_f"], out["dense"]["mkpts1_f"], rtol=0, atol=1e-3)
+
+
+def _nhwc(*shape: int, seed: int = 0) -> torch.Tensor:
+    return torch.randn(*shape, generator=torch.Generator().manual_seed(seed)).contiguous(
+        memory_format=torch.channels_last)
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+@pytest.mark.parametrize("act", ["none", "relu", "leaky_relu"])
+def test_winograd_conv_equals_the_direct_conv(act: str, monkeypatch) -> None:
+    """F(4x4, 3x3) against the float64 direct convolution: sides that are not multiples of 4, a batch of
+    two, several tile blocks with a partial last one, each activation; the result stays NHWC."""
+    from vmatcher_hloc.model import common
+
+    monkeypatch.setattr(common, "WINOGRAD_TILES_PER_BLOCK", 24)
+    torch.manual_seed(1)
+    conv = torch.nn.Conv2d(128, 96, 3, 1, 1).eval()
+    for shape in ((2, 128, 37, 53), (1, 128, 5, 3), (1, 128, 16, 16)):
+        x = _nhwc(*shape)
+        with torch.no_grad():
+            got = common.winograd_conv3x3(conv, x, act, 0.1)
+            ref = F.conv2d(x.double(), conv.weight.double(), conv.bias.double(), padding=1)
+        ref = {"none": ref, "relu": F.relu(ref), "leaky_relu": F.leaky_relu(ref, 0.1)}[act]
+        assert got is not None and got.is_contiguous(memory_format=torch.channels_last)
+        err = float((got.double() - ref).abs().max() / ref.abs().max())
+        assert err < 3e-5, (shape, err)
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+def test_winograd_applies_only_where_it_pays_and_follows_weight_updates() -> None:
+    from vmatcher_hloc.model.common import winograd_conv3x3, winograd_pays
+
+    conv = torch.nn.Conv2d(128, 128, 3, 1, 1).eval()
+    x = _nhwc(1, 128, 12, 12)
+    with torch.no_grad():
+        assert winograd_pays(conv, x)
+        assert not winograd_pays(conv, x.contiguous())  # NCHW
+        assert not winograd_pays(torch.nn.Conv2d(64, 128, 3, 1, 1), _nhwc(1, 64, 12, 12))  # too few inputs
+        assert not winograd_pays(torch.nn.Conv2d(128, 128, 3, 2, 1), x)  # stride 2
+        assert not winograd_pays(torch.nn.Conv2d(128, 128, 1), x)
+        assert not winograd_pays(conv, x.bfloat16())
+        with torch.autocast(**BF16):
+            assert not winograd_pays(conv, x)
+        with kernels.use("torch"):
+            assert not winograd_pays(conv, x)
+        before = winograd_conv3x3(conv, x)
+        conv.weight.mul_(2.0)  # in place: the cached transformed kernel must not be reused
+        after = winograd_conv3x3(conv, x)
+        torch.testing.assert_close(after - conv.bias[:, None, None], 2 * (before - conv.bias[:, None, None]),
+                                   rtol=1e-4, atol=1e-4)
+    assert not winograd_pays(conv, x)  # conv.weight needs its gradient outside no_grad
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+def test_winograd_kernel_failure_falls_back_to_the_direct_conv(monkeypatch, caplog, fresh_kernels) -> None:
+    from vmatcher_hloc.model import _winograd_numba
+    from vmatcher_hloc.model.common import conv_act
+
+    def broken(*args):
+        raise RuntimeError("Failed in nopython mode pipeline")
+
+    conv = torch.nn.Conv2d(128, 64, 3, 1, 1).eval()
+    x = _nhwc(1, 128, 20, 24)
+    monkeypatch.setattr(_winograd_numba, "output_transform", broken)
+    with torch.no_grad(), caplog.at_level("WARNING"):
+        got = conv_act(conv, x, "relu")
+    assert "the kernel output_transform failed" in caplog.text and kernels.module("winograd") is None
+    torch.testing.assert_close(got, F.relu(F.conv2d(x, conv.weight, conv.bias, padding=1)), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
+def test_winograd_path_keeps_the_matches(monkeypatch) -> None:
+    """The shipped weights on a textured synthetic pair (fp32, NHWC): the backbone's and the fine maps' 3x3
+    convs go through Winograd, and the matches are those of oneDNN's direct convs (ids equal, keypoints
+    within 1e-3 px)."""
+    from vmatcher_hloc.model import common
+    from vmatcher_hloc.synthetic import make_scene
+
+    scene = make_scene(num_views=2, image_size=(320, 240), seed=3)
+    gray = [scene.render(i)[0].mean(axis=2, dtype="float32") / 255.0 for i in range(2)]
+    images = [torch.from_numpy(g)[None, None].contiguous(memory_format=torch.channels_last) for g in gray]
+    matcher = load_model("vmatcher-t", weights="shipped", device="cpu", precision="fp32")
+    spy = KernelCalls(monkeypatch)
+    out = {}
+    for name, channels in (("winograd", 128), ("direct", 10 ** 9)):
+        monkeypatch.setattr(common, "WINOGRAD_MIN_CHANNELS", channels)
+        with torch.inference_mode():
+            out[name] = matcher.net(*images)
+    assert spy.count("winograd", "input_transform") >= 2 * 8  # 4 backbone + 4 fine convs per image
+    assert len(out["direct"]["i_ids"]) > 200
+    for key in ("b_ids", "i_ids", "j_ids"):
+        assert torch.equal(out["winograd"][key], out["direct"][key]), key
+    torch.testing.assert_close(out["winograd"]["mkpts1_f"], out["direct"]["mkpts1_f"], rtol=0, atol=1e-3)

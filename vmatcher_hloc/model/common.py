@@ -93,8 +93,13 @@ def fused_dtype(x: Tensor, *params: Tensor | None) -> torch.dtype | None:
 
 
 def conv_act(conv: nn.Conv2d, x: Tensor, act: str = "relu", slope: float = 0.01) -> Tensor:
-    """``act(conv(x))`` for ``act`` in relu / leaky_relu: one oneDNN kernel (the activation as a post-op)
-    where the ``onednn`` backend applies, plain ops otherwise."""
+    """``act(conv(x))`` for ``act`` in none / relu / leaky_relu: by :func:`winograd_conv3x3` where it applies,
+    else one oneDNN kernel (the activation as a post-op) where the ``onednn`` backend applies, else plain ops."""
+    y = winograd_conv3x3(conv, x, act, slope)
+    if y is not None:
+        return y
+    if act == "none":
+        return conv(x)
     dtype = fused_dtype(x, conv.weight, conv.bias)
     if dtype is not None and conv.padding_mode == "zeros":
         bias = conv.bias.to(dtype) if conv.bias is not None else None
@@ -115,6 +120,79 @@ def conv_add(conv: nn.Conv2d, x: Tensor, other: Tensor) -> Tensor:
             x.to(dtype), other.to(dtype), conv.weight.to(dtype), bias, conv.padding, conv.stride, conv.dilation,
             conv.groups, "add", None, None, [], None)
     return conv(x) + other
+
+
+#: Winograd pays from this many input channels on (benchmarks/bench_winograd.py: 64 channels are
+#: transform-bound and no faster than oneDNN's direct convolution)
+WINOGRAD_MIN_CHANNELS = 128
+#: output tiles (4 x 4 pixels) transformed and multiplied per block: the block's buffers stay in cache and
+#: under glibc's mmap threshold (fresh, page-faulting memory otherwise)
+WINOGRAD_TILES_PER_BLOCK = 320
+# F(4x4, 3x3) kernel transform G (Lavin & Gray, points 0, +-1, +-2)
+_WINOGRAD_G = ((1 / 4, 0, 0), (-1 / 6, -1 / 6, -1 / 6), (-1 / 6, 1 / 6, -1 / 6), (1 / 24, 1 / 12, 1 / 6),
+               (1 / 24, -1 / 12, 1 / 6), (0, 0, 1))
+
+
+def winograd_pays(conv: nn.Conv2d, x: Tensor) -> bool:
+    """Whether :func:`winograd_conv3x3` runs ``conv`` on ``x``: a 3x3 / stride 1 / padding 1 convolution with
+    at least :data:`WINOGRAD_MIN_CHANNELS` inputs, float32 NHWC inference on the CPU (no autocast, no
+    gradient: the ``winograd`` backend of :mod:`.kernels` applies)."""
+    from .kernels import applies
+
+    if (conv.kernel_size != (3, 3) or conv.stride != (1, 1) or conv.padding != (1, 1) or conv.dilation != (1, 1)
+            or conv.groups != 1 or conv.padding_mode != "zeros" or conv.in_channels < WINOGRAD_MIN_CHANNELS):
+        return False
+    if x.dtype != torch.float32 or conv.weight.dtype != torch.float32 or torch.is_autocast_enabled("cpu"):
+        return False
+    if x.ndim != 4 or not x.is_contiguous(memory_format=torch.channels_last):
+        return False
+    return applies("winograd", x, conv.weight, conv.bias) is not None
+
+
+def winograd_weights(conv: nn.Conv2d) -> Tensor:
+    """The transformed kernel G g G^T of ``conv`` as (36, in, out), cached on the module for its current
+    weights (the cache follows in-place updates: it is keyed by the weight's version and storage)."""
+    w = conv.weight
+    key = (w._version, w.data_ptr(), tuple(w.shape))
+    cached = conv.__dict__.get("_winograd_cache")
+    if cached is None or cached[0] != key:
+        g = torch.tensor(_WINOGRAD_G, dtype=torch.float64)
+        u = (g @ w.detach().double() @ g.T).permute(2, 3, 1, 0).reshape(36, w.shape[1], w.shape[0])
+        cached = conv.__dict__["_winograd_cache"] = (key, u.float().contiguous())
+    return cached[1]
+
+
+def winograd_conv3x3(conv: nn.Conv2d, x: Tensor, act: str = "none", slope: float = 0.01) -> Tensor | None:
+    """``act(conv(x))`` by Winograd F(4x4, 3x3): per block of output tiles, the numba input transform, 36
+    GEMMs (``torch.bmm``) and the output transform with bias and activation. 4x fewer multiplications than
+    the direct convolution, with float32 errors of ~1e-5 of the output's range (direct: ~2e-6). None where
+    it does not apply (:func:`winograd_pays`) or a kernel failed (the caller then runs the convolution)."""
+    from . import kernels
+
+    if not winograd_pays(conv, x):
+        return None
+    n, _, height, width = x.shape
+    tiles_h, tiles_w = -(-height // 4), -(-width // 4)
+    u = winograd_weights(conv)
+    bias = (conv.bias.detach() if conv.bias is not None else x.new_zeros(conv.out_channels)).contiguous()
+    y = torch.empty(n, conv.out_channels, height, width, dtype=x.dtype, memory_format=torch.channels_last)
+    rows = max(1, WINOGRAD_TILES_PER_BLOCK // tiles_w)
+    v = x.new_empty(36, rows * tiles_w, conv.in_channels)
+    m = x.new_empty(36, rows * tiles_w, conv.out_channels)
+    threads = torch.get_num_threads()
+    x_hwc, y_hwc = x.detach().permute(0, 2, 3, 1), y.permute(0, 2, 3, 1)
+    for k in range(n):
+        image, out = x_hwc[k].numpy(), y_hwc[k].numpy()
+        for row0 in range(0, tiles_h, rows):
+            count = min(rows, tiles_h - row0)
+            if not kernels.run("winograd", "input_transform", image, v.numpy(), tiles_w, row0, count, threads):
+                return None
+            used = count * tiles_w
+            torch.bmm(v[:, :used], u, out=m[:, :used])
+            if not kernels.run("winograd", "output_transform", m.numpy(), bias.numpy(), out, tiles_w, act, slope,
+                               row0, count, threads):
+                return None
+    return y
 
 
 def _has_pointwise_conv() -> bool:

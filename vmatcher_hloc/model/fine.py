@@ -136,7 +136,7 @@ def conv_float_output(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
     that dtype, whose result is not rounded (the fine features' rounding moves stage-1 argmaxes)."""
     low = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
     if x.device.type != "cpu" or low not in (torch.bfloat16, torch.float16) or conv.padding_mode != "zeros":
-        return conv(x)
+        return conv_act(conv, x, "none")
     with torch.autocast("cpu", enabled=False):
         bias = None if conv.bias is None else conv.bias.to(low).float()
         return F.conv2d(x.to(low).float(), conv.weight.to(low).float(), bias, conv.stride, conv.padding,
@@ -150,7 +150,7 @@ def conv_bn_leaky_conv(seq: nn.Sequential, x: torch.Tensor, float_output: bool =
         hidden = conv_act(seq[0], x, "leaky_relu", seq[2].negative_slope)
     else:
         hidden = seq[2](seq[1](seq[0](x)))
-    return conv_float_output(seq[3], hidden) if float_output else seq[3](hidden)
+    return conv_float_output(seq[3], hidden) if float_output else conv_act(seq[3], hidden, "none")
 
 
 class FinePreprocess(nn.Module):

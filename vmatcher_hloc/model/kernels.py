@@ -47,6 +47,8 @@ BACKENDS: dict[str, Backend] = {b.name: b for b in (
             "the PyTorch path", "cpu", backward=False),
     Backend("coarse", f"{__package__}._coarse_numba", "full-mode coarse log-normalisers and candidates (numba)",
             "the PyTorch path", "cpu", backward=False),
+    Backend("winograd", f"{__package__}._winograd_numba", "3x3 convolutions by Winograd F(4x4, 3x3) (numba "
+            "transforms around PyTorch GEMMs)", "oneDNN's direct convolution", "cpu", backward=False),
     Backend("onednn", "torch", "conv + activation / + sum and the Mamba depthwise conv + SiLU as single oneDNN "
             "kernels (post-ops: one pass less over each output)", "separate PyTorch ops", "cpu", backward=False),
 )}
