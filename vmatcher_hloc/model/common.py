@@ -122,8 +122,8 @@ def conv_add(conv: nn.Conv2d, x: Tensor, other: Tensor) -> Tensor:
     return conv(x) + other
 
 
-#: Winograd pays from this many input channels on (benchmarks/bench_winograd.py: 64 channels are
-#: transform-bound and no faster than oneDNN's direct convolution)
+#: Winograd pays from this many input channels on (benchmarks/bench_winograd.py, docs/BENCHMARKS.md: with
+#: 64 the transforms dominate and it is slower than oneDNN's direct convolution)
 WINOGRAD_MIN_CHANNELS = 128
 #: output tiles (4 x 4 pixels) transformed and multiplied per block: the block's buffers stay in cache and
 #: under glibc's mmap threshold (fresh, page-faulting memory otherwise)
