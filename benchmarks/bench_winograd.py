@@ -6,8 +6,14 @@ conv + ReLU (the path it replaces), and the largest error of each against the fl
 relative to the output's largest magnitude. ``WINOGRAD_MIN_CHANNELS`` in ``model/common.py`` comes from
 this table: convs with 64 inputs are transform-bound and do not gain (the script times them anyway).
 
+``--pairs DIR`` adds the whole forward (shipped VMatcher-T, Opt, fp32) on the TUM pair at 640x480 and the
+Sceaux pair at 1024x768 of ``bench_matchers.py`` for each ``--min-channels`` threshold (``off``: oneDNN only),
+the thresholds interleaved in every round, since the single-conv times of the 128-channel convs vary between
+runs by more than their gain.
+
     MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=17179869184 \
-        python benchmarks/bench_winograd.py [--sizes 640x480 1024x768] [--runs 5] [--threads 2]
+        python benchmarks/bench_winograd.py [--sizes 640x480 1024x768] [--runs 5] [--threads 2] \
+        [--pairs ../shared/data --min-channels off 128 256]
 """
 
 from __future__ import annotations
@@ -55,6 +61,10 @@ def main() -> None:
     parser.add_argument("--sizes", nargs="+", default=["640x480", "1024x768"], help="image sizes WxH")
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--pairs", type=Path, default=None,
+                        help="photo folder with freiburg/ and sceaux_castle/: also time the whole forward")
+    parser.add_argument("--min-channels", nargs="+", default=["off", "128", "256"],
+                        help="WINOGRAD_MIN_CHANNELS values for --pairs (off: never)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -84,6 +94,34 @@ def main() -> None:
                 t_direct, t_wino = median_seconds(direct, args.runs), median_seconds(winograd, args.runs)
             print(f"| {size} | {label} | {cin} -> {cout} | {x.shape[3]}x{x.shape[2]} | {t_direct * 1e3:.0f} | "
                   f"{t_wino * 1e3:.0f} | {t_direct / t_wino:.2f}x | {errors[0]:.1e} | {errors[1]:.1e} |", flush=True)
+
+
+    if args.pairs is not None:
+        time_forward(args.pairs, args.min_channels, args.runs)
+
+
+def time_forward(photos: Path, thresholds: list[str], runs: int) -> None:
+    from vmatcher_hloc import load_model
+
+    tum, sceaux = photos / "freiburg", photos / "sceaux_castle"
+    pairs = {"640x480": (tum / "1341847980.722988.png", tum / "1341847983.738736.png", 640),
+             "1024x768": (sceaux / "100_7100.jpg", sceaux / "100_7101.jpg", 1024)}
+    matcher = load_model("vmatcher-t", weights="shipped", device="cpu", precision="fp32", opt=True)
+    values = {t: (10 ** 9 if t == "off" else int(t)) for t in thresholds}
+    print(f"\n| pair | {' | '.join(f'min channels {t}, s' for t in thresholds)} | matches |")
+    print(f"|---|{'---|' * len(thresholds)}---|")
+    for size, (a, b, side) in pairs.items():
+        times: dict[str, list[float]] = {t: [] for t in thresholds}
+        counts = set()
+        for round_ in range(runs + 1):  # the first round warms up
+            for t in thresholds:
+                common.WINOGRAD_MIN_CHANNELS = values[t]
+                result = matcher.match(a, b, resize_max=side)
+                counts.add(len(result["scores"]))
+                if round_:
+                    times[t].append(result["time"])
+        print(f"| {size} | {' | '.join(f'{statistics.median(times[t]):.2f}' for t in thresholds)} | "
+              f"{'/'.join(map(str, sorted(counts)))} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -43,7 +43,8 @@ def input_tiles(x, v, tiles_w, row0, r0, r1):
                         row[:] = 0.0
             for j in range(6):
                 for c in range(channels):
-                    a0, a1, a2, a3, a4, a5 = d[j, c], d[6 + j, c], d[12 + j, c], d[18 + j, c], d[24 + j, c], d[30 + j, c]
+                    a0, a1, a2 = d[j, c], d[6 + j, c], d[12 + j, c]
+                    a3, a4, a5 = d[18 + j, c], d[24 + j, c], d[30 + j, c]
                     h[j, c] = 4.0 * a0 - 5.0 * a2 + a4
                     h[6 + j, c] = -4.0 * a1 - 4.0 * a2 + a3 + a4
                     h[12 + j, c] = 4.0 * a1 - 4.0 * a2 - a3 + a4
@@ -84,7 +85,8 @@ def output_tiles(m, bias, y, tiles_w, act, slope, row0, r0, r1):
                     dst[c] = src[c]
             for b in range(6):
                 for c in range(channels):
-                    m0, m1, m2, m3, m4, m5 = g[b, c], g[6 + b, c], g[12 + b, c], g[18 + b, c], g[24 + b, c], g[30 + b, c]
+                    m0, m1, m2 = g[b, c], g[6 + b, c], g[12 + b, c]
+                    m3, m4, m5 = g[18 + b, c], g[24 + b, c], g[30 + b, c]
                     h[b, c] = m0 + m1 + m2 + m3 + m4
                     h[6 + b, c] = m1 - m2 + 2.0 * (m3 - m4)
                     h[12 + b, c] = m1 + m2 + 4.0 * (m3 + m4)
