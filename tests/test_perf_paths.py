@@ -609,7 +609,7 @@ def test_winograd_conv_equals_the_direct_conv(act: str, monkeypatch) -> None:
     two, several tile blocks with a partial last one, each activation; the result stays NHWC."""
     from vmatcher_hloc.model import common
 
-    monkeypatch.setattr(common, "WINOGRAD_TILES_PER_BLOCK", 24)
+    monkeypatch.setattr(common, "WINOGRAD_TILES_PER_BLOCK", 42)  # 37 x 53: blocks of 3, 3, 3, 1 tile rows
     torch.manual_seed(1)
     conv = torch.nn.Conv2d(128, 96, 3, 1, 1).eval()
     for shape in ((2, 128, 37, 53), (1, 128, 5, 3), (1, 128, 16, 16)):
