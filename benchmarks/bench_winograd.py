@@ -19,10 +19,10 @@ runs by more than their gain.
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -30,6 +30,8 @@ import torch.nn.functional as F
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_mapping import cpu_name  # noqa: E402
 from vmatcher_hloc.model import common  # noqa: E402
 
 #: (label, input channels, output channels, downsampling of the image) of the stride-1 3x3 convs
@@ -39,14 +41,7 @@ CONVS = [("backbone block_2/3", 64, 64, 2), ("backbone block_5/6", 128, 128, 4),
          ("fine layer1_outconv2[3]", 128, 64, 2)]
 
 
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
-
-
-def median_seconds(fn, runs: int) -> float:
+def median_seconds(fn: Callable[[], object], runs: int) -> float:
     fn()
     times = []
     for _ in range(runs):
@@ -94,13 +89,12 @@ def main() -> None:
                 t_direct, t_wino = median_seconds(direct, args.runs), median_seconds(winograd, args.runs)
             print(f"| {size} | {label} | {cin} -> {cout} | {x.shape[3]}x{x.shape[2]} | {t_direct * 1e3:.0f} | "
                   f"{t_wino * 1e3:.0f} | {t_direct / t_wino:.2f}x | {errors[0]:.1e} | {errors[1]:.1e} |", flush=True)
-
-
     if args.pairs is not None:
         time_forward(args.pairs, args.min_channels, args.runs)
 
 
 def time_forward(photos: Path, thresholds: list[str], runs: int) -> None:
+    """Median forward seconds of T Opt fp32 on the benchmark pairs per ``WINOGRAD_MIN_CHANNELS`` value."""
     from vmatcher_hloc import load_model
 
     tum, sceaux = photos / "freiburg", photos / "sceaux_castle"

@@ -640,12 +640,21 @@ def test_winograd_applies_only_where_it_pays_and_follows_weight_updates() -> Non
             assert not winograd_pays(conv, x)
         with kernels.use("torch"):
             assert not winograd_pays(conv, x)
+        assert not winograd_pays(conv, _nhwc(1, 96, 12, 12))  # the direct conv raises on wrong channels
+        assert not winograd_pays(conv, x[:, :, :0])  # empty
         before = winograd_conv3x3(conv, x)
         conv.weight.mul_(2.0)  # in place: the cached transformed kernel must not be reused
         after = winograd_conv3x3(conv, x)
+        conv.weight.data.mul_(0.5)  # a write that bumps no version counter
+        again = winograd_conv3x3(conv, x)
         torch.testing.assert_close(after - conv.bias[:, None, None], 2 * (before - conv.bias[:, None, None]),
                                    rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(again, before, rtol=1e-5, atol=1e-5)
     assert not winograd_pays(conv, x)  # conv.weight needs its gradient outside no_grad
+    with torch.inference_mode():  # weights made in inference mode have no version counter
+        frozen = torch.nn.Conv2d(128, 128, 3, 1, 1).eval()
+        got = winograd_conv3x3(frozen, x)
+        torch.testing.assert_close(got, F.conv2d(x, frozen.weight, frozen.bias, padding=1), rtol=1e-4, atol=1e-4)
 
 
 @pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
@@ -677,13 +686,26 @@ def test_winograd_path_keeps_the_matches(monkeypatch) -> None:
     gray = [scene.render(i)[0].mean(axis=2, dtype="float32") / 255.0 for i in range(2)]
     images = [torch.from_numpy(g)[None, None].contiguous(memory_format=torch.channels_last) for g in gray]
     matcher = load_model("vmatcher-t", weights="shipped", device="cpu", precision="fp32")
-    spy = KernelCalls(monkeypatch)
+    ran, real = [], common.winograd_conv3x3
+
+    def spy(conv, x, *args):
+        y = real(conv, x, *args)
+        ran.append((conv.in_channels, conv.out_channels, x.shape[0], y is not None))
+        return y
+
+    monkeypatch.setattr(common, "winograd_conv3x3", spy)
     out = {}
     for name, channels in (("winograd", 128), ("direct", 10 ** 9)):
         monkeypatch.setattr(common, "WINOGRAD_MIN_CHANNELS", channels)
         with torch.inference_mode():
             out[name] = matcher.net(*images)
-    assert spy.count("winograd", "input_transform") >= 2 * 8  # 4 backbone + 4 fine convs per image
+        taken = sorted((i, o, n) for i, o, n, used in ran if used)
+        ran.clear()
+        if name == "winograd":  # backbone blocks 5, 6, 8, 9 (both images at once) and the 4 fine convs per image
+            assert taken == sorted([(128, 128, 2)] * 2 + [(256, 256, 2)] * 2
+                                   + [(256, 256, 1), (256, 128, 1), (128, 128, 1), (128, 64, 1)] * 2), taken
+        else:
+            assert taken == []
     assert len(out["direct"]["i_ids"]) > 200
     for key in ("b_ids", "i_ids", "j_ids"):
         assert torch.equal(out["winograd"][key], out["direct"][key]), key

@@ -4,7 +4,8 @@ transforms around the 36 GEMMs that ``common.winograd_conv3x3`` runs in PyTorch.
 
 Input transform, per 6 x 6 input tile d (zero outside the image): V = B^T d B. Output transform, per
 4 x 4 output tile: Y = A^T M A + bias, then the activation. B^T and A^T are Lavin & Gray's matrices for the
-points 0, +-1, +-2 (written out below)."""
+points 0, +-1, +-2 (written out below; G, for the kernels, is in ``common.py``). The same six rows are
+written out for both axes on purpose: helper calls writing through array arguments do not vectorise."""
 
 from __future__ import annotations
 
@@ -41,7 +42,7 @@ def input_tiles(x, v, tiles_w, row0, r0, r1):
                             row[c] = src[c]
                     else:
                         row[:] = 0.0
-            for j in range(6):
+            for j in range(6):  # B^T along the columns, then (below) the same six rows along the rows
                 for c in range(channels):
                     a0, a1, a2 = d[j, c], d[6 + j, c], d[12 + j, c]
                     a3, a4, a5 = d[18 + j, c], d[24 + j, c], d[30 + j, c]
@@ -83,7 +84,7 @@ def output_tiles(m, bias, y, tiles_w, act, slope, row0, r0, r1):
                 dst, src = g[k], m[k, t]
                 for c in range(channels):
                     dst[c] = src[c]
-            for b in range(6):
+            for b in range(6):  # A^T along the columns, then (below) along the rows
                 for c in range(channels):
                     m0, m1, m2 = g[b, c], g[6 + b, c], g[12 + b, c]
                     m3, m4, m5 = g[18 + b, c], g[24 + b, c], g[30 + b, c]
@@ -115,9 +116,12 @@ def output_tiles(m, bias, y, tiles_w, act, slope, row0, r0, r1):
 
 
 def input_transform(x: np.ndarray, v: np.ndarray, tiles_w: int, row0: int, rows: int, threads: int) -> None:
+    """:func:`input_tiles` for tile rows [row0, row0 + rows) of one (H, W, C) image, split over threads."""
     run_split(input_tiles, rows, threads, x, v, tiles_w, row0)
 
 
 def output_transform(m: np.ndarray, bias: np.ndarray, y: np.ndarray, tiles_w: int, act: str, slope: float,
                      row0: int, rows: int, threads: int) -> None:
+    """:func:`output_tiles` for tile rows [row0, row0 + rows) of one (H, W, Co) output, split over threads;
+    ``act`` is none / relu / leaky_relu."""
     run_split(output_tiles, rows, threads, m, bias, y, tiles_w, ACTIVATIONS[act], np.float32(slope), row0)

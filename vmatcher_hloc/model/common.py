@@ -144,22 +144,36 @@ def winograd_pays(conv: nn.Conv2d, x: Tensor) -> bool:
         return False
     if x.dtype != torch.float32 or conv.weight.dtype != torch.float32 or torch.is_autocast_enabled("cpu"):
         return False
-    if x.ndim != 4 or not x.is_contiguous(memory_format=torch.channels_last):
+    if x.ndim != 4 or x.numel() == 0 or x.shape[1] != conv.in_channels or conv.weight.shape[1] != x.shape[1]:
+        return False  # empty input or wrong channel counts: the direct convolution's result or error
+    if not x.is_contiguous(memory_format=torch.channels_last):
         return False
     return applies("winograd", x, conv.weight, conv.bias) is not None
 
 
 def winograd_weights(conv: nn.Conv2d) -> Tensor:
     """The transformed kernel G g G^T of ``conv`` as (36, in, out), cached on the module for its current
-    weights (the cache follows in-place updates: it is keyed by the weight's version and storage)."""
-    w = conv.weight
-    key = (w._version, w.data_ptr(), tuple(w.shape))
+    weights. The cache key is the weight's storage, shape and a random projection of its values, so any
+    write to the weights (``.data``, fused optimizers, inference tensors without a version) is seen, for a
+    dot product per call (~0.1 ms against the convolution's tens)."""
+    w = conv.weight.detach()
+    key = (w.data_ptr(), tuple(w.shape), float(w.reshape(-1) @ _projection(w.numel())))
     cached = conv.__dict__.get("_winograd_cache")
     if cached is None or cached[0] != key:
         g = torch.tensor(_WINOGRAD_G, dtype=torch.float64)
-        u = (g @ w.detach().double() @ g.T).permute(2, 3, 1, 0).reshape(36, w.shape[1], w.shape[0])
+        u = (g @ w.double() @ g.T).permute(2, 3, 1, 0).reshape(36, w.shape[1], w.shape[0])
         cached = conv.__dict__["_winograd_cache"] = (key, u.float().contiguous())
     return cached[1]
+
+
+_PROJECTIONS: dict[int, Tensor] = {}
+
+
+def _projection(n: int) -> Tensor:
+    """A fixed random float32 vector of length ``n`` (the weight fingerprint of :func:`winograd_weights`)."""
+    if n not in _PROJECTIONS:
+        _PROJECTIONS[n] = torch.rand(n, generator=torch.Generator().manual_seed(n), dtype=torch.float32) + 0.5
+    return _PROJECTIONS[n]
 
 
 def winograd_conv3x3(conv: nn.Conv2d, x: Tensor, act: str = "none", slope: float = 0.01) -> Tensor | None:
@@ -175,7 +189,8 @@ def winograd_conv3x3(conv: nn.Conv2d, x: Tensor, act: str = "none", slope: float
     tiles_h, tiles_w = -(-height // 4), -(-width // 4)
     u = winograd_weights(conv)
     bias = (conv.bias.detach() if conv.bias is not None else x.new_zeros(conv.out_channels)).contiguous()
-    y = torch.empty(n, conv.out_channels, height, width, dtype=x.dtype, memory_format=torch.channels_last)
+    y = torch.empty(n, conv.out_channels, height, width, dtype=x.dtype, device=x.device,
+                    memory_format=torch.channels_last)
     rows = max(1, WINOGRAD_TILES_PER_BLOCK // tiles_w)
     v = x.new_empty(36, rows * tiles_w, conv.in_channels)
     m = x.new_empty(36, rows * tiles_w, conv.out_channels)
