@@ -1,5 +1,6 @@
 """Datasets, a few optimisation steps, trainer checkpoint/resume and weight export (tiny model, small images)."""
 
+import csv
 import json
 
 import cv2
@@ -107,7 +108,7 @@ def test_a_few_steps_on_one_pair_reduce_the_loss():
 def test_trainer_checkpoint_resume_and_export(tmp_path):
     from vmatcher_hloc.checkpoint import read_state_dict
     from vmatcher_hloc.train import export_weights
-    from vmatcher_hloc.train.trainer import Trainer, load_config
+    from vmatcher_hloc.train.trainer import Trainer, load_config, lr_at
 
     for k in range(3):
         cv2.imwrite(str(tmp_path / f"im{k}.png"), _texture(seed=k))
@@ -125,7 +126,7 @@ def test_trainer_checkpoint_resume_and_export(tmp_path):
     assert (tmp_path / "run/val_log.jsonl").read_text().count("auc@5") == 1
     t2 = Trainer(load_config(None, overrides))
     t2.resume(tmp_path / "run/last.ckpt")
-    assert t2.step == 2 and t2.samples == 2
+    assert t2.step == 2 and t2.samples == 2 and t2.optimizer_steps == 2  # the optimizer state came along
     t2.run()
     assert torch.load(tmp_path / "run/last.ckpt", weights_only=False)["global_step"] == 4
     out = export_weights(tmp_path / "run/last.ckpt", tmp_path / "w.pt")
@@ -135,13 +136,16 @@ def test_trainer_checkpoint_resume_and_export(tmp_path):
     state = read_state_dict(out)
     net = _tiny_net()
     net.load_state_dict(state, strict=True)
-    t3 = Trainer(load_config(None, overrides))
+    t3 = Trainer(load_config(None, overrides + ["optim.warmup_steps=3"]))
     t3.resume(out)  # exported weights resume too (fresh optimizer)
-    assert t3.step == 4 and t3.samples == 4
+    assert t3.step == 4 and t3.samples == 4 and t3.optimizer_steps == 0
+    t3.run()  # and warm the lr up again from where the run stood (past the schedule's own warm-up)
+    rows = list(csv.DictReader(open(tmp_path / "run/train_log.csv")))
+    o = t3.cfg.optim
+    assert [float(r["lr"]) for r in rows[-2:]] == pytest.approx([0.1 * lr_at(4, o), 0.4 * lr_at(5, o)], rel=1e-4)
 
 
 def test_trainer_with_the_softargmax_loss_logs_it_and_exports_the_mode(tmp_path):
-    import csv
 
     from vmatcher_hloc.train import export_weights
     from vmatcher_hloc.train.trainer import Trainer, load_config
@@ -213,6 +217,11 @@ def test_shipped_configs_parse_and_lr_schedule():
     assert lr_at(0, o) == pytest.approx(o.lr * o.warmup_ratio)
     assert lr_at(o.warmup_steps, o) == pytest.approx(o.lr)
     assert lr_at(o.total_steps, o) == pytest.approx(o.lr * o.min_lr_ratio)
+    # a fresh optimizer at step 5000 (resumed from exported weights) warms up again, then rejoins the cosine
+    assert lr_at(5000, o, optimizer_steps=0) == pytest.approx(lr_at(5000, o) * o.warmup_ratio)
+    assert lr_at(5000, o, optimizer_steps=o.warmup_steps // 2) == pytest.approx(
+        lr_at(5000, o) * (1 + o.warmup_ratio) / 2)
+    assert lr_at(5000, o, optimizer_steps=o.warmup_steps) == lr_at(5000, o) < o.lr
     with pytest.raises(TrainConfigError, match="unknown key"):
         load_config(None, ["optim.lrr=1"])
 

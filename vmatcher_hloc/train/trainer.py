@@ -212,12 +212,17 @@ def load_config(path: str | os.PathLike | None = None, overrides: list[str] | No
     return cfg
 
 
-def lr_at(step: int, o: OptimConfig) -> float:
-    """Linear warm-up from ``warmup_ratio * lr`` to ``lr``, then cosine decay to ``min_lr_ratio * lr``."""
-    if step < o.warmup_steps:
-        return o.lr * (o.warmup_ratio + (1 - o.warmup_ratio) * step / max(1, o.warmup_steps))
-    t = min(1.0, (step - o.warmup_steps) / max(1, o.total_steps - o.warmup_steps))
-    return o.lr * (o.min_lr_ratio + (1 - o.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t)))
+def lr_at(step: int, o: OptimConfig, optimizer_steps: int | None = None) -> float:
+    """Cosine decay from ``lr`` (at ``warmup_steps``) to ``min_lr_ratio * lr`` (at ``total_steps``), times a
+    linear warm-up from ``warmup_ratio`` to 1 over the optimizer's first ``warmup_steps`` steps.
+
+    ``optimizer_steps`` is how many steps the optimizer state has taken (default ``step``: trained from
+    scratch). A fresh AdamW moves every weight by about ``lr`` in its first steps whatever its gradient, so
+    a run resumed from exported weights (no optimizer state) warms up again at its current point."""
+    age = step if optimizer_steps is None else optimizer_steps
+    warm = o.warmup_ratio + (1 - o.warmup_ratio) * age / max(1, o.warmup_steps) if age < o.warmup_steps else 1.0
+    t = min(1.0, max(0, step - o.warmup_steps) / max(1, o.total_steps - o.warmup_steps))
+    return warm * o.lr * (o.min_lr_ratio + (1 - o.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t)))
 
 
 def split_sources(cfg: DataConfig, base: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
@@ -320,6 +325,7 @@ class Trainer:
             {"train": sorted(train_src), "val": sorted(val_src), "holdout_patterns": cfg.data.holdout,
              "exclude_patterns": cfg.data.exclude}, indent=1))
         self.step, self.samples, self.wall, self.best = 0, 0, 0.0, -1.0
+        self.optimizer_steps = 0  # steps taken by this optimizer state (the warm-up follows it)
         self._stop = False
 
     def _freeze(self, names: list[str]) -> None:
@@ -342,6 +348,7 @@ class Trainer:
         ckpt = {"state_dict": state, "optimizer_states": [self.opt.state_dict()], "global_step": self.step,
                 "vmatcher_hloc": {"config": json.loads(json.dumps(asdict(self.cfg), default=list)),
                                   "samples": self.samples, "wall_seconds": self.wall, "best": self.best,
+                                  "optimizer_steps": self.optimizer_steps,
                                   "torch_rng": torch.get_rng_state(), **(extra or {})}}
         path = self.run_dir / name
         tmp = path.with_suffix(".tmp")
@@ -356,17 +363,21 @@ class Trainer:
             raise VMatcherError(f"cannot read checkpoint {path}: {err}") from None
         state = {k[len(PREFIX):] if k.startswith(PREFIX) else k: v for k, v in ckpt["state_dict"].items()}
         self.net.load_state_dict(state, strict=True)
-        if ckpt.get("optimizer_states"):
-            self.opt.load_state_dict(ckpt["optimizer_states"][0])
         # an exported weights file (``train export``) also resumes: weights + counters, fresh optimizer
         meta = ckpt.get("vmatcher_hloc") or {**ckpt.get("meta", {}),
                                              "wall_seconds": 3600 * float(ckpt.get("meta", {}).get("wall_hours") or 0)}
         self.step = int(ckpt.get("global_step", meta.get("global_step") or 0))
+        self.optimizer_steps = 0  # a fresh optimizer warms up again (lr_at)
+        if ckpt.get("optimizer_states"):
+            self.opt.load_state_dict(ckpt["optimizer_states"][0])
+            self.optimizer_steps = int(meta.get("optimizer_steps", self.step))
         self.samples, self.wall = int(meta.get("samples") or 0), float(meta.get("wall_seconds") or 0.0)
         self.best = float(meta.get("best", -1.0) if "best" in meta else -1.0)
         if "torch_rng" in meta:
             torch.set_rng_state(meta["torch_rng"])
-        logger.info("resumed %s at step %d (%d samples, %.1f h)", path, self.step, self.samples, self.wall / 3600)
+        logger.info("resumed %s at step %d (%d samples, %.1f h)%s", path, self.step, self.samples, self.wall / 3600,
+                    "" if self.optimizer_steps else f"; fresh optimizer: the lr warms up again over "
+                    f"{self.cfg.optim.warmup_steps} steps")
 
     # -- loop ----------------------------------------------------------------------------------------
     def _next_batch(self) -> dict:
@@ -415,7 +426,7 @@ class Trainer:
 
         bar = tqdm(total=o.total_steps, initial=self.step, mininterval=60, dynamic_ncols=False, ncols=100)
         while self.step < o.total_steps and not self._stop:
-            lr = lr_at(self.step, o)
+            lr = lr_at(self.step, o, self.optimizer_steps)
             for group in self.opt.param_groups:
                 group["lr"] = lr
             self.opt.zero_grad(set_to_none=True)
@@ -444,6 +455,7 @@ class Trainer:
                 continue
             self.opt.step()
             self.step += 1
+            self.optimizer_steps += 1
             self.wall = wall0 + time.time() - start
             acc["grad_norm"] = acc.get("grad_norm", 0.0) + float(gnorm) * n_acc / max(1, good)
             bar.update(1)
@@ -452,7 +464,7 @@ class Trainer:
                 row = {k: acc[k] / n_acc for k in acc}
                 row.update(step=self.step, samples=self.samples, wall_hours=round(self.wall / 3600, 4), lr=lr,
                            steps_per_s=cfg.log_every_steps / (now - last_log), skipped=skipped)
-                writer.writerow({k: (round(v, 5) if isinstance(v, float) else v) for k, v in row.items()
+                writer.writerow({k: (float(f"{v:.5g}") if isinstance(v, float) else v) for k, v in row.items()
                                  if k in columns})
                 csv_file.flush()
                 bar.set_postfix(loss=f"{row['loss']:.3f}", lr=f"{lr:.1e}")
