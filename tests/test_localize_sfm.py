@@ -160,6 +160,27 @@ def test_every_query_localized_accurately(setup, tmp_path, estimator):
     assert on_disk["localized"] == 3 and on_disk["queries"].keys() == summary["queries"].keys()
 
 
+def test_hloc_script_api(setup):
+    """hloc's demo notebook, verbatim but for the import: QueryLocalizer + pose_from_cluster on one query."""
+    from vmatcher_hloc.localization.localize_sfm import QueryLocalizer, pose_from_cluster
+    from vmatcher_hloc.pairs import parse_retrieval
+
+    model = pycolmap.Reconstruction(setup.model)
+    view = setup.queries[0]
+    camera = pycolmap.Camera(model="PINHOLE", width=view.width, height=view.height,
+                             params=[view.K[0, 0], view.K[1, 1], view.K[0, 2], view.K[1, 2]])
+    ref_ids = [model.find_image_with_name(n).image_id for n in parse_retrieval(setup.loc_pairs)[view.name]]
+    conf = {"estimation": {"ransac": {"max_error": 12}}, "refinement": {"refine_focal_length": True,
+                                                                        "refine_extra_params": True}}
+    localizer = QueryLocalizer(model, conf)
+    ret, log = pose_from_cluster(localizer, view.name, camera, ref_ids, setup.features, setup.loc_matches)
+    centre, angle = pose_errors(ret["cam_from_world"], view)
+    assert centre < MAX_CENTRE_ERROR and angle < MAX_ROTATION_ERROR
+    assert ret["num_inliers"] > 100 and log["db"] == ref_ids and len(log["points3D_ids"]) >= ret["num_inliers"]
+    assert camera.params[0] == view.K[0, 0]  # the caller's camera is untouched; the refined one is in ret
+    assert ret["camera"].params[0] != camera.params[0]
+
+
 def test_deterministic_and_results_format(setup, tmp_path):
     texts = []
     for i in range(2):
@@ -323,6 +344,11 @@ def test_config_passes_through_to_the_estimator(setup, tmp_path, caplog):
     name = setup.queries[0].name
     assert tight["ransac_thresh"] == 0.3
     assert 0 < tight["queries"][name]["num_inliers"] < base["queries"][name]["num_inliers"]
+    # a query's own options merge key by key: its "estimation" keeps the run's RANSAC threshold
+    merged = localize_sfm.main(setup.model, queries, setup.loc_pairs, setup.features, setup.loc_matches,
+                               tmp_path / "e.txt", config={"estimation": {"ransac": {"max_error": 0.3}}},
+                               query_configs={name: {"estimation": {"estimate_focal_length": False}}}, progress=False)
+    assert merged["queries"][name]["num_inliers"] == tight["queries"][name]["num_inliers"]
     # hloc's shallow merge: an "estimation" key replaces ransac_thresh entirely (and says so)
     with caplog.at_level(logging.WARNING, logger="vmatcher_hloc.localization"):
         replaced = localize_sfm.main(setup.model, queries, setup.loc_pairs, setup.features, setup.loc_matches,

@@ -71,5 +71,10 @@ def test_stops_at_a_complete_model_and_respects_a_user_seed(monkeypatch, databas
     reconstruction.map_with_trials(database, tmp_path, tmp_path / "models", options={"random_seed": 7}, trials=4)
     assert seeds == [None]  # the user's options, one run
     seeds = fake_runs(monkeypatch, [{0: FakeModel(2, 56)}])
+    options = pycolmap.IncrementalPipelineOptions()
+    options.random_seed = 7
+    reconstruction.map_with_trials(database, tmp_path, tmp_path / "models", options=options, trials=4)
+    assert seeds == [7]  # a seed set in a pipeline options object is the user's too: kept, one run
+    seeds = fake_runs(monkeypatch, [{0: FakeModel(2, 56)}])
     reconstruction.map_with_trials(database, tmp_path, tmp_path / "models", trials=1)
     assert len(seeds) == 1

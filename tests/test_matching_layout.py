@@ -9,9 +9,9 @@ import pytest
 from tests.test_matching_fakes import FakeDense, fake_conf, make_scene, write_pairs_file
 from tests.test_matching_reference import ref_merge
 from vmatcher_hloc import cli
-from vmatcher_hloc.errors import ImageError
+from vmatcher_hloc.errors import HDF5FileError, ImageError
 from vmatcher_hloc.matching import core, main
-from vmatcher_hloc.h5io import find_pair, get_matches, names_to_pair, names_to_pair_old
+from vmatcher_hloc.h5io import find_pair, get_keypoints, get_matches, names_to_pair, names_to_pair_old
 
 from tests.helpers import walk_h5
 
@@ -141,6 +141,20 @@ def test_rerun_skips_and_legacy_keys(tmp_path, caplog):
     assert core._done_pairs(legacy, [(DB[0], DB[1]), (DB[0], DB[2])]) == {(DB[0], DB[1])}
 
 
+def test_a_legacy_key_that_is_another_images_group_is_kept(tmp_path):
+    """The legacy key of (a.png, b.png) is 'a.png_b.png', also the group of the pairs of image 'a.png_b.png'."""
+    images = make_scene(tmp_path / "images", ["a.png", "b.png", "a.png_b.png", "c.png"])
+    pairs_path = write_pairs_file(tmp_path / "p.txt", [("a.png_b.png", "c.png"), ("a.png", "b.png")])
+    _, matches_path = main(fake_conf(), pairs_path, images, tmp_path / "out")
+    with h5py.File(matches_path, "r") as fd:
+        assert find_pair(fd, "a.png_b.png", "c.png") == (names_to_pair("a.png_b.png", "c.png"), False)
+        assert find_pair(fd, "a.png", "b.png") == (names_to_pair("a.png", "b.png"), False)
+    (tmp_path / "p.txt").write_text("a.png b.png\n")  # rewriting (a, b) alone keeps the other image's pairs
+    main(fake_conf(), tmp_path / "p.txt", images, tmp_path / "out", overwrite=True)
+    with h5py.File(matches_path, "r") as fd:
+        assert "matches0" in fd[names_to_pair("a.png_b.png", "c.png")]
+
+
 def test_missing_images_all_listed_before_matching(tmp_path):
     images, _ = scene(tmp_path)
     pairs_path = write_pairs_file(tmp_path / "p.txt", [(DB[0], "db/nope1.png"), ("x/nope 2.png", DB[1]),
@@ -261,3 +275,18 @@ def test_cli_match(tmp_path, monkeypatch, capsys):
     rc = cli.main(["match", "--images", str(images), "--pairs", str(tmp_path / "missing.txt"), "--export",
                    str(tmp_path / "out")])
     assert rc == 2 and "pairs file not found" in capsys.readouterr().err
+
+
+def test_a_truncated_matches_file_is_named(tmp_path):
+    """What a run killed while writing leaves: h5py's own error names no file; ours names it, and nothing is lost."""
+    images, pairs_path = scene(tmp_path)
+    features_path, matches_path = main(fake_conf(), pairs_path, images, tmp_path / "out")
+    matches_path.write_bytes(matches_path.read_bytes()[:100])
+    truncated = matches_path.read_bytes()
+    with pytest.raises(HDF5FileError, match=f"{matches_path}: cannot open the HDF5 file"):
+        main(fake_conf(), pairs_path, images, tmp_path / "out")
+    assert matches_path.read_bytes() == truncated  # left as found, for the user to inspect
+    with pytest.raises(HDF5FileError, match="no keypoints for image 'db/nope.png'"):
+        get_keypoints(features_path, "db/nope.png")
+    with pytest.raises(HDF5FileError, match="nope.h5: HDF5 file not found"):
+        get_keypoints(tmp_path / "nope.h5", "db/a.png")

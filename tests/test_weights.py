@@ -261,6 +261,8 @@ def test_resolve_weights(monkeypatch, tmp_path):
     assert weights.resolve_weights("vmatcher-b", shipped) == shipped
     with pytest.raises(CheckpointError, match=r"nope\.ckpt: weights file not found"):
         weights.resolve_weights("vmatcher-b", tmp_path / "nope.ckpt")
+    with pytest.raises(CheckpointError, match=r"'T' is a variant: pass variant='T'"):  # hloc-style weights="T"
+        weights.resolve_weights("vmatcher-b", "t")
 
 
 # --------------------------------------------------------------------------------------------- CLI info

@@ -32,7 +32,7 @@ import torch
 
 from .config import allocate_layers
 from .errors import CheckpointError
-from .registry import variant_of
+from .registry import get_model, variant_of
 
 logger = logging.getLogger(__name__)
 
@@ -271,7 +271,9 @@ def load_weights(net: torch.nn.Module, state: Mapping[str, torch.Tensor] | str |
     parts = [f"{source}: checkpoint does not fit the model"]
     ckpt_info, net_info = inspect_state(state), inspect_state(own)
     if (ckpt_info.num_layers, ckpt_info.bidirectional) != (net_info.num_layers, net_info.bidirectional):
-        parts.append(f"checkpoint is {ckpt_info.describe()} but the model is {net_info.describe()}")
+        parts.append(f"checkpoint is {ckpt_info.describe()} but the model is {net_info.describe()}"
+                     + (f" (load it with variant={get_model(ckpt_info.variant).variant!r}, or leave the variant "
+                        "unset to detect it)" if ckpt_info.variant else ""))
     if ckpt_info.bn_fused and not net_info.bn_fused:
         parts.append("checkpoint was saved after BN fusion (backbone.block_N.layer.weight/bias); save the "
                      "weights before fusing (vmatcher_hloc.checkpoint.save_state_dict) or use the unfused file")

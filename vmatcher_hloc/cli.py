@@ -196,11 +196,12 @@ def cmd_map(args: argparse.Namespace) -> int:
     from .sfm.mapping import format_summary, map_images
 
     executor = executor_from_args(args)
+    trials = {} if args.mapper_trials is None else {"mapper_trials": args.mapper_trials}
     summary = map_images(args.images, args.outputs, pairs=args.pairs, conf=args.conf, variant=args.variant,
                          weights=args.weights, mapper=args.mapper, camera_mode=args.camera_mode,
                          camera_model=args.camera_model, camera_params=args.camera_params, max_kps=args.max_kps,
                          resize_max=args.resize_max, descriptors=args.descriptors, viz=args.viz,
-                         rotations=args.rotations, executor=executor)
+                         rotations=args.rotations, executor=executor, **trials)
     print(format_summary(summary))
     return 0 if summary["model"] is not None else 1
 
@@ -498,6 +499,10 @@ def _add_map_parsers(subparsers: Any) -> None:
             p.add_argument("--descriptors", type=Path, default=None,
                            help="hloc global-descriptor file for retrieval:K (default: computed from the network)")
             p.add_argument("--mapper", default="incremental", choices=["incremental", "global", "hierarchical"])
+            p.add_argument("--mapper-trials", type=int, default=None, metavar="N",
+                           help="incremental mapper: rerun with other seeds (at most N runs in all) while the "
+                                "largest model misses images; 1 = one run, as hloc (default: "
+                                "sfm.reconstruction.DEFAULT_MAPPER_TRIALS, 4)")
             p.add_argument("--camera-mode", default="auto", choices=["auto", "single", "per_image", "per_folder"])
             p.add_argument("--camera-model", default=None, help="COLMAP camera model, e.g. SIMPLE_RADIAL, PINHOLE")
             p.add_argument("--camera-params", default=None, help="its parameters, e.g. '500,320,240'")

@@ -15,3 +15,7 @@ class CheckpointError(VMatcherError):
 
 class WeightsDownloadError(VMatcherError):
     """Weights could not be downloaded or failed their size/checksum check."""
+
+
+class HDF5FileError(VMatcherError):
+    """An HDF5 features / matches file cannot be opened or lacks an image (e.g. truncated by a killed run)."""

@@ -24,6 +24,8 @@ from typing import Iterable, Mapping
 import h5py
 import numpy as np
 
+from .errors import HDF5FileError
+
 logger = logging.getLogger(__name__)
 
 MATCH_DATASETS = ("keypoints0", "keypoints1", "scores", "matches0", "matching_scores0")
@@ -61,10 +63,22 @@ def is_complete_pair(hfile: h5py.File, key: str) -> bool:
     return isinstance(obj, h5py.Group) and isinstance(obj.get("matches0"), h5py.Dataset)
 
 
+def open_h5(path: Path | str) -> h5py.File:
+    """``h5py.File(path, "r")``; a file that cannot be opened is an :class:`HDF5FileError` naming it (h5py's own
+    message does not)."""
+    if not Path(path).is_file():
+        raise HDF5FileError(f"{path}: HDF5 file not found")
+    try:
+        return h5py.File(str(path), "r", libver="latest")
+    except OSError as err:
+        raise HDF5FileError(f"{path}: cannot open the HDF5 file ({err}); a run killed while writing it, in hloc or "
+                            "elsewhere, can leave it truncated: delete it to start again") from None
+
+
 def list_h5_names(path: Path) -> list[str]:
     """Parent-group path of every dataset (hloc ``list_h5_names``), sorted for determinism."""
     names = set()
-    with h5py.File(str(path), "r", libver="latest") as fd:
+    with open_h5(path) as fd:
         def visit(_, obj):
             if isinstance(obj, h5py.Dataset):
                 names.add(obj.parent.name.strip("/"))
@@ -75,7 +89,7 @@ def list_h5_names(path: Path) -> list[str]:
 def names_with_dataset(path: Path, key: str) -> list[str]:
     """Names of the groups (images) that hold a dataset called ``key``, sorted."""
     names = []
-    with h5py.File(str(path), "r", libver="latest") as fd:
+    with open_h5(path) as fd:
         def visit(name, obj):
             if isinstance(obj, h5py.Dataset) and name.rsplit("/", 1)[-1] == key:
                 names.append(obj.parent.name.strip("/"))
@@ -98,7 +112,7 @@ def read_named_datasets(paths: list[Path], names: list[str], key: str) -> np.nda
     missing = [n for n in names if n not in owner]
     if missing:
         raise KeyError(f"no {key} for {len(missing)} images, e.g. {', '.join(missing[:5])}")
-    handles = {p: h5py.File(str(p), "r", libver="latest") for p in set(owner.values())}
+    handles = {p: open_h5(p) for p in set(owner.values())}
     try:
         return np.stack([handles[owner[n]][n][key][()] for n in names])
     finally:
@@ -109,7 +123,9 @@ def read_named_datasets(paths: list[Path], names: list[str], key: str) -> np.nda
 def get_keypoints(path: Path, name: str,
                   return_uncertainty: bool = False) -> np.ndarray | tuple[np.ndarray, float | None]:
     """The ``keypoints`` array of an image (stored dtype), optionally with its ``uncertainty`` attribute."""
-    with h5py.File(str(path), "r", libver="latest") as hfile:
+    with open_h5(path) as hfile:
+        if not isinstance(hfile.get(f"{name}/keypoints"), h5py.Dataset):
+            raise HDF5FileError(f"{path}: no keypoints for image {name!r}")
         dset = hfile[name]["keypoints"]
         p = dset.__array__()
         uncertainty = dset.attrs.get("uncertainty")
@@ -118,7 +134,7 @@ def get_keypoints(path: Path, name: str,
 
 def get_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
     """``(matches (K, 2) [idx0, idx1], scores (K,))`` of a pair, columns flipped for a reversed key."""
-    with h5py.File(str(path), "r", libver="latest") as hfile:
+    with open_h5(path) as hfile:
         pair, reverse = find_pair(hfile, name0, name1)
         matches = hfile[pair]["matches0"].__array__()
         scores = hfile[pair]["matching_scores0"].__array__()
@@ -136,6 +152,13 @@ def write_features(fd: h5py.File, name: str, keypoints: np.ndarray, score: np.nd
     grp = fd.create_group(name)
     grp.create_dataset("keypoints", data=keypoints)
     grp.create_dataset("score", data=score)
+
+
+def is_pair_group(hfile: h5py.File, key: str) -> bool:
+    """Whether ``key`` holds one pair (complete, half-written or empty), not the group of an image's pairs: a
+    legacy key ``a.jpg_b.jpg`` can also be the first name of other pairs (``a.jpg_b.jpg/c.jpg``)."""
+    obj = hfile.get(key)
+    return isinstance(obj, h5py.Group) and not any(isinstance(v, h5py.Group) for v in obj.values())
 
 
 def write_pair(fd: h5py.File, key: str, data: Mapping[str, np.ndarray]) -> None:

@@ -56,7 +56,7 @@ import numpy as np
 import torch
 
 from .errors import ImageError, VMatcherError
-from .h5io import _fsync_dir, check_name, fsync_file, names_with_dataset, start_copy
+from .h5io import _fsync_dir, check_name, fsync_file, names_with_dataset, open_h5, start_copy
 from .images import load_and_preprocess
 from .pairs import _retrieve, _select, write_pairs
 
@@ -144,7 +144,7 @@ def _fingerprint(matcher, pooling: str, resize_max: Optional[int]) -> str:
 
 
 def _stored_fingerprint(path: Path) -> Optional[str]:
-    with h5py.File(str(path), "r", libver="latest") as fd:
+    with open_h5(path) as fd:
         value = fd.attrs.get(FINGERPRINT_ATTR)
     return value.decode() if isinstance(value, bytes) else value
 

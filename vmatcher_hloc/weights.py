@@ -322,8 +322,12 @@ def resolve_weights(variant: str, weights: str | os.PathLike = DEFAULT_WEIGHTS) 
         return path
     path = Path(weights).expanduser()
     if not path.is_file():
+        try:  # weights="B", as in hloc's LoFTR-style confs: the variant goes in its own key here
+            hint = f"; {get_model(str(weights)).variant!r} is a variant: pass variant={get_model(str(weights)).variant!r}"
+        except ValueError:
+            hint = ""
         raise CheckpointError(f"{path}: weights file not found (give a path, or one of "
-                              f"{', '.join(WEIGHT_SOURCES)})")
+                              f"{', '.join(WEIGHT_SOURCES)}){hint}")
     return path
 
 

@@ -39,7 +39,7 @@ import torch
 from tqdm import tqdm
 
 from ..errors import VMatcherError
-from ..h5io import names_to_pair
+from ..h5io import names_to_pair, open_h5
 from ..pairs import parse_retrieval
 from .estimators import check_estimator, estimate_absolute_pose
 from .results import write_poses
@@ -196,7 +196,7 @@ def _matches(match_file: h5py.File, q: str, r: str, path: Path, num_q: int, num_
 
 
 def pose_from_cluster(dataset_dir: Path, q: str, retrieved: list[str], feature_file: h5py.File,
-                      match_file: h5py.File, skip: int | None = None, estimator: str = "poselib",
+                      match_file: h5py.File, skip: int | None = None, estimator: str = "pycolmap",
                       ransac_thresh: float = DEFAULT_RANSAC_THRESH, seed: int = 0,
                       scans: _Scans | None = None, files: tuple[Path, Path] = (Path("features"), Path("matches")),
                       ) -> tuple[dict | None, dict[str, Any]]:
@@ -291,13 +291,14 @@ def pose_from_cluster(dataset_dir: Path, q: str, retrieved: list[str], feature_f
 
 
 def main(dataset_dir: str | Path, retrieval: str | Path, features: str | Path, matches: str | Path,
-         results: str | Path, skip_matches: int | None = None, estimator: str = "poselib",
+         results: str | Path, skip_matches: int | None = None, estimator: str = "pycolmap",
          ransac_thresh: float = DEFAULT_RANSAC_THRESH, seed: int = 0, progress: bool = True) -> dict[str, Any]:
     """hloc's ``localize_inloc.main``: write the results file, ``<results>_logs.pkl`` (hloc's keys) and
     ``<results>_summary.json``; returns the summary.
 
-    ``estimator``: "poselib" (default; what the VMatcher paper used on InLoc) or "pycolmap" (hloc's); both seeded
-    with ``seed``, so a rerun gives the same poses. ``ransac_thresh`` in pixels (hloc: 48).
+    ``estimator``: "pycolmap" (default, hloc's) or "poselib" (what the VMatcher paper used on InLoc, and the
+    default of ``pipelines/inloc.py``); both seeded with ``seed``, so a rerun gives the same poses.
+    ``ransac_thresh`` in pixels (hloc: 48).
     """
     t_start = time.perf_counter()
     check_estimator(estimator)
@@ -320,8 +321,7 @@ def main(dataset_dir: str | Path, retrieval: str | Path, features: str | Path, m
     scans = _Scans(dataset_dir)
     logger.info("Starting localization of %d queries (%s, RANSAC threshold %s px)...", len(queries), estimator,
                 ransac_thresh)
-    with h5py.File(str(features), "r", libver="latest") as feature_file, \
-            h5py.File(str(matches), "r", libver="latest") as match_file:
+    with open_h5(features) as feature_file, open_h5(matches) as match_file:
         for q in tqdm(queries, disable=not progress, desc="localization"):
             t0 = time.perf_counter()
             ret, log = pose_from_cluster(dataset_dir, q, retrieval_dict[q], feature_file, match_file, skip_matches,

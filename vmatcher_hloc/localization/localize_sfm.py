@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from ..errors import VMatcherError
+from ..errors import HDF5FileError, VMatcherError
 from ..h5io import get_keypoints, get_matches, list_feature_names
 from ..pairs import parse_retrieval
 from ..sfm.compat import cam_from_world
@@ -99,6 +99,18 @@ def do_covisibility_clustering(frame_ids: Sequence[int], reconstruction: "pycolm
     return sorted(clusters, key=len, reverse=True)
 
 
+def merge_options(config: Mapping[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+    """``config`` with ``extra`` merged in key by key at every level, so a query's
+    ``{"estimation": {"estimate_focal_length": True}}`` keeps the run's ``estimation.ransac.max_error``."""
+    merged = copy.deepcopy(dict(config))
+    for key, value in extra.items():
+        if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
+            merged[key] = merge_options(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
 def split_options(config: Mapping[str, Any], estimator: str) -> tuple[float, dict, dict]:
     """(RANSAC threshold, estimation options, refinement options) for ``estimator`` from hloc's ``config``.
 
@@ -157,15 +169,49 @@ class _Model:
         return self._covisible[image_id]
 
 
-def pose_from_cluster(model: _Model, qname: str, query_camera: "pycolmap.Camera", db_ids: Sequence[int],
-                      features_path: Path, matches_path: Path, estimator: str, thresh: float,
-                      estimation: Mapping[str, Any], refinement: Mapping[str, Any], seed: int,
+class QueryLocalizer:
+    """hloc's ``QueryLocalizer``: a reference model and a PnP config (``{"estimation": ..., "refinement": ...}``).
+
+    ``localize(points2D_all, points2D_idxs, points3D_id, query_camera)`` returns hloc's PnP result dict
+    (``cam_from_world``, ``num_inliers``, ``inlier_mask``, with the refined ``camera``) or None. Beyond hloc:
+    ``estimator`` ("pycolmap" or "poselib"), a RANSAC ``seed``, and :meth:`with_config` for one query's options.
+    """
+
+    def __init__(self, reconstruction: "pycolmap.Reconstruction | _Model", config: Mapping[str, Any] | None = None,
+                 estimator: str = "pycolmap", seed: int = 0):
+        check_estimator(estimator)
+        self.model = reconstruction if isinstance(reconstruction, _Model) else _Model(reconstruction)
+        self.reconstruction = self.model.rec
+        self.config, self.estimator, self.seed = dict(config or {}), estimator, seed
+        self.thresh, self.estimation, self.refinement = split_options(self.config, estimator)
+
+    def with_config(self, extra: Mapping[str, Any]) -> "QueryLocalizer":
+        """The same model with ``extra`` merged key by key over this config (:func:`merge_options`)."""
+        return QueryLocalizer(self.model, merge_options(self.config, extra), self.estimator, self.seed)
+
+    def localize(self, points2D_all: np.ndarray, points2D_idxs: Sequence[int], points3D_id: Sequence[int],
+                 query_camera: "pycolmap.Camera") -> dict[str, Any] | None:
+        if len(points3D_id) == 0:
+            return None
+        points3D = np.array([self.reconstruction.points3D[j].xyz for j in points3D_id], np.float64)
+        camera = copy.deepcopy(query_camera)  # refinement may change it; the caller's camera stays as given
+        est = estimate_absolute_pose(np.asarray(points2D_all, np.float64)[list(points2D_idxs)], points3D, camera,
+                                     estimator=self.estimator, ransac_thresh=self.thresh,
+                                     estimation_options=self.estimation, refinement_options=self.refinement,
+                                     seed=self.seed)
+        return None if est is None else {**est.as_hloc(), "camera": camera}
+
+
+def pose_from_cluster(localizer: QueryLocalizer, qname: str, query_camera: "pycolmap.Camera", db_ids: Sequence[int],
+                      features_path: Path, matches_path: Path,
                       problems: dict[str, list] | None = None) -> tuple[dict[str, Any] | None, dict[str, Any]]:
-    """hloc's ``pose_from_cluster``: 2D-3D matches of ``qname`` to the images ``db_ids``, then PnP.
+    """hloc's ``pose_from_cluster``: 2D-3D matches of ``qname`` to the images ``db_ids``, then
+    ``localizer.localize``.
 
     Returns ``(PnP_ret or None, log)`` with hloc's log keys. A pair missing from the matches file, or whose
     indices do not fit the keypoints, is dropped with a warning and recorded in ``problems["missing_pairs"]``.
     """
+    model = localizer.model
     kpq = get_keypoints(features_path, qname).astype(np.float64).reshape(-1, 2)
     kpq += 0.5  # COLMAP coordinates
     kp_idx_to_3D: dict[int, list[int]] = defaultdict(list)
@@ -179,6 +225,8 @@ def pose_from_cluster(model: _Model, qname: str, query_camera: "pycolmap.Camera"
         points3D_ids = model.point3D_ids(db_id)
         try:
             matches, _ = get_matches(matches_path, qname, image.name)
+        except HDF5FileError:
+            raise
         except (ValueError, KeyError) as err:
             logger.warning("Query %s: pair (%s, %s) is not in the matches file %s (%s); pair skipped.",
                            qname, qname, image.name, matches_path, str(err).strip())
@@ -202,14 +250,7 @@ def pose_from_cluster(model: _Model, qname: str, query_camera: "pycolmap.Camera"
     idxs = list(kp_idx_to_3D.keys())
     mkp_idxs = [i for i in idxs for _ in kp_idx_to_3D[i]]
     mp3d_ids = [j for i in idxs for j in kp_idx_to_3D[i]]
-    ret = None
-    if mp3d_ids:
-        points3D = np.array([model.rec.points3D[j].xyz for j in mp3d_ids], np.float64)
-        camera = copy.deepcopy(query_camera)
-        est = estimate_absolute_pose(kpq[mkp_idxs], points3D, camera, estimator=estimator, ransac_thresh=thresh,
-                                     estimation_options=estimation, refinement_options=refinement, seed=seed)
-        if est is not None:
-            ret = {**est.as_hloc(), "camera": camera}
+    ret = localizer.localize(kpq, mkp_idxs, mp3d_ids, query_camera)
     mkp_to_3D_to_db = [(j, kp_idx_to_3D_to_db[idx][j]) for idx in kp_idx_to_3D for j in kp_idx_to_3D[idx]]
     log = {
         "db": list(db_ids),
@@ -246,7 +287,7 @@ def main(reference_sfm: "Path | str | pycolmap.Reconstruction", queries: "Path |
     ``(name, pycolmap.Camera)``. Writes ``results``, ``f"{results}_logs.pkl"`` and ``f"{results}_summary.json"``;
     returns the summary (see the module docstring).
 
-    ``query_configs`` (optional) maps a query name to config keys shallow-merged over ``config`` for that query
+    ``query_configs`` (optional) maps a query name to config keys merged (key by key) over ``config`` for that query
     only (e.g. focal-length estimation for photos without EXIF).
     """
     t_start = time.perf_counter()
@@ -263,11 +304,12 @@ def main(reference_sfm: "Path | str | pycolmap.Reconstruction", queries: "Path |
         logger.warning("config['estimation'] replaces ransac_thresh=%s entirely (hloc's shallow merge); set "
                        "config['estimation']['ransac']['max_error'] instead.", ransac_thresh)
     config = {"estimation": {"ransac": {"max_error": ransac_thresh}}, **(config or {})}
-    thresh, estimation, refinement = split_options(config, estimator)
-    query_options = {q: split_options({**config, **c}, estimator) for q, c in (query_configs or {}).items()}
+    localizer = QueryLocalizer(model, config, estimator, seed)
+    thresh = localizer.thresh
+    query_localizers = {q: localizer.with_config(c) for q, c in (query_configs or {}).items()}
     if estimator == "pycolmap":  # an unknown option is an error before any query is tried
-        for _, est, ref in [(thresh, estimation, refinement), *query_options.values()]:
-            check_options(est, ref)
+        for loc in [localizer, *query_localizers.values()]:
+            check_options(loc.estimation, loc.refinement)
     feature_names = set(list_feature_names(features))
 
     poses: dict[str, Any] = {}
@@ -304,9 +346,8 @@ def main(reference_sfm: "Path | str | pycolmap.Reconstruction", queries: "Path |
             entry["reason"] = f"not in the features file {features.name}"
             continue
 
-        def localize(ids, options=query_options.get(qname, (thresh, estimation, refinement))):
-            return pose_from_cluster(model, qname, qcam, ids, features, matches, estimator, *options, seed,
-                                     problems)
+        def localize(ids, query_localizer=query_localizers.get(qname, localizer)):
+            return pose_from_cluster(query_localizer, qname, qcam, ids, features, matches, problems)
 
         if covisibility_clustering:
             clusters = do_covisibility_clustering(db_ids, model.rec, model.covisible)
@@ -376,5 +417,5 @@ def main(reference_sfm: "Path | str | pycolmap.Reconstruction", queries: "Path |
     return summary
 
 
-__all__ = ["main", "pose_from_cluster", "do_covisibility_clustering", "load_reference",
-           "split_options", "LocalizationError", "STATUSES"]
+__all__ = ["main", "QueryLocalizer", "pose_from_cluster", "do_covisibility_clustering", "load_reference",
+           "merge_options", "split_options", "LocalizationError", "STATUSES"]

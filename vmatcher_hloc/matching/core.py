@@ -32,8 +32,8 @@ from ..rotation import parse_rotations
 from . import merge
 from .dense import run_dense
 from .executors import Executor, resolve_executor
-from ..h5io import (Staging, check_name, commit, is_complete_pair, list_feature_names, names_to_pair, pair_keys,
-                   start_copy, write_features, write_pair)
+from ..h5io import (Staging, check_name, commit, is_complete_pair, is_pair_group, list_feature_names, names_to_pair,
+                   open_h5, pair_keys, start_copy, write_features, write_pair)
 
 logger = logging.getLogger("vmatcher_hloc.matching")
 
@@ -94,7 +94,7 @@ def _done_pairs(match_path: Path, pairs: Sequence[tuple[str, str]]) -> set:
     """Pairs whose group (any of the four hloc keys) is complete in the matches file."""
     if not match_path.exists():
         return set()
-    with h5py.File(str(match_path), "r", libver="latest") as fd:
+    with open_h5(match_path) as fd:
         return {p for p in pairs if any(is_complete_pair(fd, k) for k, _ in pair_keys(*p))}
 
 
@@ -109,7 +109,7 @@ def _load_features(paths: Sequence[Path], names: set) -> tuple[dict[str, np.ndar
     try:
         for name in sorted(names & set(name2ref)):
             i = name2ref[name]
-            fd = handles.get(i) or handles.setdefault(i, h5py.File(str(paths[i]), "r", libver="latest"))
+            fd = handles.get(i) or handles.setdefault(i, open_h5(paths[i]))
             grp = fd[name]
             kps[name] = grp["keypoints"][()]
             scores[name] = grp["scores"][()] if "scores" in grp else None
@@ -230,7 +230,7 @@ def match_and_assign(conf: dict, pairs_path: Path, image_dir: Path, match_path: 
                 else:
                     m0, s0 = matches0[(name0, name1)]
                 for stale, _ in pair_keys(name0, name1):  # incomplete or overwritten groups in any form
-                    if stale in fd and stale != key:
+                    if stale != key and is_pair_group(fd, stale):
                         del fd[stale]
                 write_pair(fd, key, dict(keypoints0=kpts0, keypoints1=kpts1, scores=scores, matches0=m0,
                                          matching_scores0=s0))

@@ -29,7 +29,7 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from ..errors import ImageError, VMatcherError
+from ..errors import HDF5FileError, ImageError, VMatcherError
 from ..h5io import get_keypoints, get_matches, list_feature_names
 from ..pairs import parse_pairs, unique_pairs
 from .compat import cam_from_world
@@ -301,6 +301,8 @@ def read_pair_matches(matches_path: Path, name0: str, name1: str,
     """Matches (K, 2) ``[idx0, idx1]`` of a pair, filtered by ``scores > min_match_score`` when set (hloc)."""
     try:
         matches, scores = get_matches(matches_path, name0, name1)
+    except HDF5FileError:
+        raise
     except ValueError:
         raise MissingPairError(f"pair ({name0}, {name1}) is not in the matches file {matches_path} "
                                "(maybe it was matched with a different pairs file)") from None

@@ -19,7 +19,8 @@ from ..images import list_images
 from ..matching import get_conf
 from ..matching import main as match_dense
 from ..matching.executors import Executor
-from .reconstruction import main as reconstruct
+from ..registry import DEFAULT_WEIGHTS
+from .reconstruction import DEFAULT_MAPPER_TRIALS, main as reconstruct
 from .summary import summarize
 
 logger = logging.getLogger(__name__)
@@ -80,8 +81,8 @@ def make_pairs(spec: str | Path | None, names: list[str], image_dir: Path, outpu
 def _retrieval_matcher(model_conf: dict[str, Any]):
     from ..api import load_model
 
-    return load_model(model_conf["variant"], model_conf["weights"], device=model_conf["device"],
-                      precision=model_conf["precision"])
+    return load_model(model_conf.get("variant"), model_conf.get("weights", DEFAULT_WEIGHTS),
+                      device=model_conf.get("device", "auto"), precision=model_conf.get("precision", "auto"))
 
 
 def _model_sizes(sfm_dir: Path, largest) -> list[dict[str, Any]]:
@@ -105,7 +106,7 @@ def map_images(image_dir: str | Path, outputs: str | Path, pairs: str | Path | N
                mapper: str = "incremental", camera_mode: str = "auto", camera_model: str | None = None,
                camera_params: str | None = None, max_kps: int | None = 8192, resize_max: int | None = None,
                descriptors: str | Path | None = None, viz: bool = False,
-               mapper_options: dict[str, Any] | None = None,
+               mapper_options: dict[str, Any] | None = None, mapper_trials: int = DEFAULT_MAPPER_TRIALS,
                rotations: Sequence[int] | None = None,
                executor: Executor | str | None = None) -> dict[str, Any]:
     """Map the images below ``image_dir``; returns the summary (also written to ``outputs/sfm/summary.json``).
@@ -116,7 +117,8 @@ def map_images(image_dir: str | Path, outputs: str | Path, pairs: str | Path | N
     ``rotations`` (the rotation search of ``conf["model"]``, e.g. ``[0, 90, 180, 270]``: one forward per angle)
     override it. Intrinsics: EXIF focal length when present, else COLMAP's guess, or ``camera_model`` +
     ``camera_params`` (e.g. ``"PINHOLE"``, ``"500,500,320,240"``). ``summary["model"]`` is None when no model
-    came out (images that do not overlap). ``executor``: where the dense pass runs (``matching.main``'s; e.g. a
+    came out (images that do not overlap). ``mapper_trials``: incremental-mapper reruns with other seeds while
+    the largest model misses images (1 = hloc's single run; :func:`~.reconstruction.map_with_trials`). ``executor``: where the dense pass runs (``matching.main``'s; e.g. a
     ``RayExecutor``).
     """
     image_dir, outputs = Path(image_dir), Path(outputs)
@@ -153,7 +155,7 @@ def map_images(image_dir: str | Path, outputs: str | Path, pairs: str | Path | N
     timings: dict[str, float] = {}
     rec = reconstruct(sfm_dir, image_dir, pairs_path, features, matches, camera_mode=camera_mode,
                       image_list=names, image_options=image_options or None, mapper_options=mapper_options,
-                      mapper=mapper, timings=timings)
+                      mapper=mapper, timings=timings, mapper_trials=mapper_trials)
     stages.update(timings)
 
     summary: dict[str, Any] = {

@@ -137,9 +137,10 @@ def map_with_trials(database_path: Path, image_dir: Path, models_path: Path, map
     photo collections a poor one leaves a two-image model that nothing else registers to, while another run
     starts from a pair that registers everything. The seeds make single-threaded runs repeatable; with several
     threads COLMAP's runs still vary, so the retries make a complete model likely, not certain. Other mappers,
-    and options that set ``random_seed`` themselves, run once.
+    and options that set ``random_seed`` themselves (a dict key, or a pipeline options object's field), run once.
     """
-    user_seed = isinstance(options, Mapping) and "random_seed" in options
+    user_seed = ("random_seed" in options if isinstance(options, Mapping)
+                 else options is not None and getattr(options, "random_seed", -1) != -1)  # -1: COLMAP's "unset"
     if mapper != "incremental" or trials <= 1 or user_seed:
         return run_mapper(database_path, image_dir, models_path, mapper, options, verbose)
     with pycolmap.Database.open(database_path) as db:
