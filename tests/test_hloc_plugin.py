@@ -105,6 +105,10 @@ def test_import_before_hloc_registers_through_the_finder(hloc):
     assert plugin.confs["vmatcher_aachen"]["model"]["name"] == "vmatcher"
     with pytest.raises(AttributeError):
         matchers.get_matcher("vmatcher")  # legacy API: no `Model` alias by design
+    from hloc import match_dense  # imported after the plugin: the confs are there too, a user's one kept
+    assert match_dense.confs["vmatcher_inloc"] == plugin.confs["vmatcher_inloc"]
+    assert match_dense.confs["vmatcher_aachen"] == {"output": "user-defined"}
+    assert match_dense.confs["loftr"]["model"]["name"] == "loftr"
 
 
 def test_import_after_hloc_registers_and_adds_confs(hloc):

@@ -11,9 +11,10 @@ that it holds exactly one ``BaseModel`` subclass whose ``__module__`` is that mo
 
 * :func:`register` imports hloc, defines the subclass of hloc's own ``BaseModel`` with ``__module__`` set to
   ``hloc.matchers.vmatcher`` (no aliases), installs the module in ``sys.modules`` and as ``hloc.matchers.vmatcher``,
-  and adds :data:`confs` to ``hloc.match_dense.confs`` (``setdefault``) when that module imports;
+  and adds :data:`confs` to ``hloc.match_dense.confs`` (``setdefault``: a user's conf of the same name stays);
 * importing this module calls :func:`register` when hloc is already imported, and otherwise installs a
-  ``MetaPathFinder`` that creates the module the first time hloc imports it (hloc is not imported here).
+  ``MetaPathFinder`` that creates the module the first time hloc imports it, and adds the confs when
+  ``hloc.match_dense`` imports (hloc is not imported here).
 
 The model follows hloc's LoFTR wrapper: ``image0``/``image1`` (1, C, H, W) in [0, 1] -> unbatched float32
 ``keypoints0`` (refined, sub-pixel), ``keypoints1`` (VMatcher's lattice side), ``scores``, in the pixels of the
@@ -98,19 +99,41 @@ class _Loader(importlib.abc.Loader):
         _fill(module)
 
 
+class _ConfsLoader(importlib.abc.Loader):
+    """hloc's own loader of ``hloc.match_dense``, then :func:`_add_confs` once the module has run."""
+
+    def __init__(self, loader: importlib.abc.Loader):
+        self.loader = loader
+
+    def create_module(self, spec):
+        return self.loader.create_module(spec)
+
+    def exec_module(self, module):
+        self.loader.exec_module(module)
+        for name, conf in confs.items():
+            module.confs.setdefault(name, copy.deepcopy(conf))
+
+
 class VMatcherFinder(importlib.abc.MetaPathFinder):
-    """Claims ``hloc.matchers.vmatcher`` (only if no real file provides it) without importing hloc beforehand."""
+    """Claims ``hloc.matchers.vmatcher`` (only if no real file provides it), and adds :data:`confs` to
+    ``hloc.match_dense.confs`` when hloc imports it, without importing hloc beforehand."""
 
     def find_spec(self, fullname, path=None, target=None):
+        if fullname == "hloc.match_dense":
+            spec = importlib.machinery.PathFinder.find_spec(fullname, path)
+            if spec is not None and spec.loader is not None and not isinstance(spec.loader, _ConfsLoader):
+                spec.loader = _ConfsLoader(spec.loader)
+            return spec
         if fullname != MODULE:
             return None
         return importlib.machinery.ModuleSpec(fullname, _Loader(), origin=__file__)
 
 
 def install_finder() -> None:
-    """Append the finder to ``sys.meta_path`` (idempotent)."""
+    """Put the finder on ``sys.meta_path`` (idempotent): first, so that it sees ``hloc.match_dense`` before the
+    path finder loads it; every other name it declines."""
     if not any(isinstance(f, VMatcherFinder) for f in sys.meta_path):
-        sys.meta_path.append(VMatcherFinder())
+        sys.meta_path.insert(0, VMatcherFinder())
 
 
 def uninstall_finder() -> None:
