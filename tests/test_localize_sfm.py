@@ -380,7 +380,7 @@ def _errors_in_gt(pose: pycolmap.Rigid3d, sim: dict, view: View) -> tuple[float,
     return float(np.linalg.norm(centre - view.center)), float(angle)
 
 
-def test_cli_localize_end_to_end(setup, tmp_path, capsys):
+def test_cli_localize_end_to_end(setup, tmp_path, capsys, caplog):
     """map (oracle conf) -> ``vmatcher-hloc localize`` with a photo folder outside the map's images (focal
     estimated) and with a query list (known intrinsics); poses checked in metres after aligning the map."""
     from vmatcher_hloc.cli import main as cli
@@ -411,6 +411,19 @@ def test_cli_localize_end_to_end(setup, tmp_path, capsys):
         assert centre < MAX_CENTRE_ERROR and angle < MAX_ROTATION_ERROR, (view.name, centre, angle)
     assert loc["queries"]["query/sky.jpg"]["status"] == "fallback"
     assert Path(summary["features"]).read_bytes() == features_before  # the map's keypoints stay as they were
+    matches_file = Path(loc["matches"])
+    again = ["localize", "--model", str(tmp_path / "map" / "sfm"), "--images", str(map_images_dir),
+             "--queries", str(setup.images / "query"), "--outputs", str(tmp_path / "loc"), "--pairs", "exhaustive"]
+    inode = matches_file.stat().st_ino
+    assert cli(again) == 0 and matches_file.stat().st_ino == inode  # nothing changed: the matches are reused
+    features_file = Path(summary["features"])  # a new map (here: its features file rewritten) -> matched again
+    features_file.rename(features_file.with_suffix(".old"))
+    features_file.write_bytes(features_file.with_suffix(".old").read_bytes())
+    with caplog.at_level(logging.WARNING, logger="vmatcher_hloc.localization"):
+        assert cli(again) == 0
+    assert "Matching every query again" in caplog.text and "input changed" in caplog.text
+    assert matches_file.stat().st_ino != inode
+    capsys.readouterr()
 
     # 2. a query list with intrinsics, names relative to the map's image folder, poselib
     shutil.copytree(setup.images / "query", map_images_dir / "new")

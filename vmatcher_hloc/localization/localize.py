@@ -37,6 +37,7 @@ from ..h5io import get_keypoints, list_feature_names
 from ..images import list_images
 from .localize_sfm import LocalizationError, load_reference
 from .localize_sfm import main as localize_sfm
+from .pipeline_steps import stale_reason, write_stamp
 from .results import parse_query_list
 
 if TYPE_CHECKING:
@@ -46,6 +47,8 @@ logger = logging.getLogger(__name__)
 
 #: default number of map images retrieved per query
 DEFAULT_NUM_RETRIEVED = 10
+#: the stamp (pipeline_steps) of the query matching: the map's features file and the conf it ran with
+QUERY_MATCHING = "query_matching"
 LINKED_IMAGES = "image_root"
 
 
@@ -283,8 +286,15 @@ def localize_images(model: str | Path, images: str | Path, queries: str | Path, 
     t = time.perf_counter()
     features_q = outputs / "feats-localization.h5"
     matches = outputs / f"{conf['output']}_{pairs_path.stem}.h5"
+    # matches index the map's keypoints: after a new map (or another conf) the finished pairs are stale
+    settings = {"conf": conf, "image_root": str(image_root)}
+    reason = stale_reason(outputs, QUERY_MATCHING, [features_q, matches], [map_features], settings)
+    if not overwrite and reason is not None and reason.startswith(("settings changed", "input changed")):
+        logger.warning("Matching every query again in %s: %s.", outputs, reason)
+        overwrite = True
     match_dense(conf, pairs_path, image_root, matches=matches, features=features_q, features_ref=[map_features],
                 max_kps=None, overwrite=overwrite)
+    write_stamp(outputs, QUERY_MATCHING, [map_features], settings)
     stages["matching"] = time.perf_counter() - t
 
     t = time.perf_counter()
