@@ -290,3 +290,19 @@ def test_a_truncated_matches_file_is_named(tmp_path):
         get_keypoints(features_path, "db/nope.png")
     with pytest.raises(HDF5FileError, match="nope.h5: HDF5 file not found"):
         get_keypoints(tmp_path / "nope.h5", "db/a.png")
+
+
+def test_no_room_for_the_copies_fails_before_matching(tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    images, pairs_path = scene(tmp_path)
+    _, matches_path = main(fake_conf(), pairs_path, images, tmp_path / "out")
+    before = matches_path.read_bytes()
+    write_pairs_file(tmp_path / "more.txt", [(DB[0], QUERIES[0])])
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(1 << 30, 1 << 30, 1000))
+    calls = FakeDense.calls
+    with pytest.raises(HDF5FileError, match=f"{tmp_path / 'out'}: 0.0 GiB free"):
+        main(fake_conf(), tmp_path / "more.txt", images, tmp_path / "out", matches=matches_path)
+    assert FakeDense.calls == calls and matches_path.read_bytes() == before

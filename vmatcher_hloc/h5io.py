@@ -196,6 +196,20 @@ def tmp_path_for(path: Path) -> Path:
     return path.with_name(path.name + ".tmp-commit")
 
 
+def check_room_for_copies(paths: Iterable[Path]) -> None:
+    """Each commit writes a full copy of the existing files next to them (then renames it in): fail before any
+    matching, naming the folder, when the disk cannot hold those copies."""
+    need: dict[Path, int] = {}
+    for path in map(Path, paths):
+        if path.is_file():
+            need[path.parent] = need.get(path.parent, 0) + path.stat().st_size
+    for folder, size in need.items():
+        free = shutil.disk_usage(folder).free
+        if free < size:
+            raise HDF5FileError(f"{folder}: {free / 2**30:.1f} GiB free, but updating its HDF5 files writes a "
+                                f"{size / 2**30:.1f} GiB copy of them first (then renames it in): free some space")
+
+
 def start_copy(path: Path) -> Path:
     """Copy ``path`` (if it exists) to its temporary name and return that name, ready to be appended to."""
     tmp = tmp_path_for(path)

@@ -32,8 +32,8 @@ from ..rotation import parse_rotations
 from . import merge
 from .dense import run_dense
 from .executors import Executor, resolve_executor
-from ..h5io import (Staging, check_name, commit, is_complete_pair, is_pair_group, list_feature_names, names_to_pair,
-                   open_h5, pair_keys, start_copy, write_features, write_pair)
+from ..h5io import (Staging, check_name, check_room_for_copies, commit, is_complete_pair, is_pair_group,
+                   list_feature_names, names_to_pair, open_h5, pair_keys, start_copy, write_features, write_pair)
 
 logger = logging.getLogger("vmatcher_hloc.matching")
 
@@ -173,6 +173,7 @@ def match_and_assign(conf: dict, pairs_path: Path, image_dir: Path, match_path: 
         staged = {p for p in pairs if keys[p] in staging and staging.flipped[keys[p]] == (p[0] in existing_refs)}
         to_match = [p for p in pairs if p not in staged]
         check_images(image_dir, list(chain.from_iterable(to_match)), Path(str(match_path) + ".missing.txt"))
+        check_room_for_copies([match_path, feature_path_q])
         logger.info("%d pairs: %d already in %s, %d staged from an interrupted run, %d to match.",
                     len(all_pairs), len(done), match_path.name, len(pairs) - len(to_match), len(to_match))
         t_dense = time.perf_counter()
