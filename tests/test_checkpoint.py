@@ -239,7 +239,8 @@ def test_load_wrong_variant_lists_keys():
         load_weights(fake("vmatcher-b"), fake("vmatcher-t").state_dict(), "t.ckpt")
     msg = str(err.value)
     assert msg.startswith("t.ckpt: checkpoint does not fit the model")
-    assert "checkpoint is vmatcher-t (14 layers) but the model is vmatcher-b (24 layers) (load it with variant='T'" in msg
+    assert ("checkpoint is vmatcher-t (14 layers) but the model is vmatcher-b (24 layers) (load it with "
+            "variant='T'") in msg
     assert "58 missing keys: vim_layers.14.model.in_proj.weight, vim_layers.14.model.out_proj.weight," in msg
     assert "... (+53)" in msg and "unexpected" not in msg and "\n" not in msg
 

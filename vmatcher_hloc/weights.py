@@ -323,7 +323,8 @@ def resolve_weights(variant: str, weights: str | os.PathLike = DEFAULT_WEIGHTS) 
     path = Path(weights).expanduser()
     if not path.is_file():
         try:  # weights="B", as in hloc's LoFTR-style confs: the variant goes in its own key here
-            hint = f"; {get_model(str(weights)).variant!r} is a variant: pass variant={get_model(str(weights)).variant!r}"
+            named = get_model(str(weights)).variant
+            hint = f"; {named!r} is a variant: pass variant={named!r}"
         except ValueError:
             hint = ""
         raise CheckpointError(f"{path}: weights file not found (give a path, or one of "
