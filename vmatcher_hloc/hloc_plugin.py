@@ -66,13 +66,18 @@ def _fill(module: types.ModuleType) -> None:
     module.__vmatcher_hloc__ = True
 
 
+def _merge_confs(hloc_confs: dict[str, dict[str, Any]]) -> None:
+    """Add :data:`confs` to hloc's ``match_dense.confs``; a user's conf of the same name stays."""
+    for name, conf in confs.items():
+        hloc_confs.setdefault(name, copy.deepcopy(conf))
+
+
 def _add_confs() -> None:
     try:
         import hloc.match_dense as hloc_match_dense
     except Exception:  # hloc.match_dense needs torchvision/kornia-free imports; optional
         return
-    for name, conf in confs.items():
-        hloc_match_dense.confs.setdefault(name, copy.deepcopy(conf))
+    _merge_confs(hloc_match_dense.confs)
 
 
 def register(add_confs: bool = True) -> type:
@@ -100,7 +105,7 @@ class _Loader(importlib.abc.Loader):
 
 
 class _ConfsLoader(importlib.abc.Loader):
-    """hloc's own loader of ``hloc.match_dense``, then :func:`_add_confs` once the module has run."""
+    """hloc's own loader of ``hloc.match_dense``, then :func:`_merge_confs` once the module has run."""
 
     def __init__(self, loader: importlib.abc.Loader):
         self.loader = loader
@@ -110,8 +115,7 @@ class _ConfsLoader(importlib.abc.Loader):
 
     def exec_module(self, module):
         self.loader.exec_module(module)
-        for name, conf in confs.items():
-            module.confs.setdefault(name, copy.deepcopy(conf))
+        _merge_confs(module.confs)
 
 
 class VMatcherFinder(importlib.abc.MetaPathFinder):

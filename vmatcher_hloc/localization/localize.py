@@ -37,7 +37,7 @@ from ..h5io import get_keypoints, list_feature_names
 from ..images import list_images
 from .localize_sfm import LocalizationError, load_reference
 from .localize_sfm import main as localize_sfm
-from .pipeline_steps import stale_reason, write_stamp
+from .pipeline_steps import read_stamp, stale_reason, write_stamp
 from .results import parse_query_list
 
 if TYPE_CHECKING:
@@ -288,8 +288,8 @@ def localize_images(model: str | Path, images: str | Path, queries: str | Path, 
     matches = outputs / f"{conf['output']}_{pairs_path.stem}.h5"
     # matches index the map's keypoints: after a new map (or another conf) the finished pairs are stale
     settings = {"conf": conf, "image_root": str(image_root)}
-    reason = stale_reason(outputs, QUERY_MATCHING, [features_q, matches], [map_features], settings)
-    if not overwrite and reason is not None and reason.startswith(("settings changed", "input changed")):
+    reason = stale_reason(outputs, QUERY_MATCHING, [], [map_features], settings)
+    if not overwrite and reason is not None and read_stamp(outputs, QUERY_MATCHING) is not None:
         logger.warning("Matching every query again in %s: %s.", outputs, reason)
         overwrite = True
     match_dense(conf, pairs_path, image_root, matches=matches, features=features_q, features_ref=[map_features],
