@@ -107,8 +107,8 @@ def test_intermediates_T() -> None:
     feats = seen["backbone"]  # same-size images run as one batch of two
     for tap in ("feats_c", "feats_x2", "feats_x1"):
         chan = exp[f"{tap}_chan"]
-        for i in (0, 1):
-            torch.testing.assert_close(feats[tap][i:i + 1, chan], exp[f"{tap}_{i}"], atol=1e-5, rtol=0)
+        for i in (0, 1):  # 3e-5: oneDNN's AVX2 kernels sum in another order than its AVX-512 ones (2.6e-5 seen)
+            torch.testing.assert_close(feats[tap][i:i + 1, chan], exp[f"{tap}_{i}"], atol=3e-5, rtol=0)
     chan = exp["token_chan"]
     for i in (0, 1):
         torch.testing.assert_close(seen["norm_i"][i:i + 1][..., chan], exp[f"norm_i_{i}"], atol=3e-5, rtol=0)

@@ -89,6 +89,8 @@ def fused_dtype(x: Tensor, *params: Tensor | None) -> torch.dtype | None:
     if not _HAS_POINTWISE_CONV or applies("onednn", x, *params) is None:
         return None
     dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
+    if dtype == torch.bfloat16 and not _HAS_ONEDNN_BF16:
+        return None
     return dtype if dtype in (torch.float32, torch.bfloat16) else None
 
 
@@ -217,4 +219,14 @@ def _has_pointwise_conv() -> bool:
         return False
 
 
+def _has_onednn_bf16() -> bool:
+    """Whether oneDNN runs bf16 convolutions on this CPU (AVX-512 BW/VL/DQ or AVX-NE-CONVERT); on plain AVX2 its
+    fused bf16 ops raise, and the plain ops run instead."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 _HAS_POINTWISE_CONV = _has_pointwise_conv()
+_HAS_ONEDNN_BF16 = _has_onednn_bf16()
