@@ -67,9 +67,8 @@ def match_both(matcher, gray0: np.ndarray, gray1: np.ndarray, scale: float = 1.0
             "matched_size": list(prepared[0].tensor.shape[-2:])}
 
 
-def homography_benchmark(matcher, config: str, pairs: int, size: int, seed: int, estimator: str,
-                         scale: float = 1.0, data: list[Path] | None = None) -> dict:
-    """``eval homography-folder`` on the config's held-out photos, its homography ranges, VMatcher vs SIFT."""
+def held_out_split(config: str, data: list[Path] | None = None) -> tuple[dict[str, np.ndarray], dict]:
+    """The training config's held-out photos (from ``data`` in place of its folders) and its homography ranges."""
     cfg = load_config(ROOT / config)
     if data:
         use_photo_folders(cfg.data, data)
@@ -78,7 +77,13 @@ def homography_benchmark(matcher, config: str, pairs: int, size: int, seed: int,
         raise SystemExit(f"photo folder(s) {', '.join(map(str, missing))} not found: pass --data DIR "
                          "(or --pairs 0 for the motorcycle only)")
     _, val = split_sources(cfg.data, ROOT)
-    h = cfg.data.homography
+    return val, cfg.data.homography
+
+
+def homography_benchmark(matcher, config: str, pairs: int, size: int, seed: int, estimator: str,
+                         scale: float = 1.0, data: list[Path] | None = None) -> dict:
+    """``eval homography-folder`` on the config's held-out photos, its homography ranges, VMatcher vs SIFT."""
+    val, h = held_out_split(config, data)
     result = evaluate_homography_folder(val, {"vmatcher": VMatcherPairs(matcher), "sift": SiftPairs()}, pairs,
                                         (size, size), seed, h["max_angle"], h["scale_range"][1], scale=scale,
                                         estimators=(estimator,), example=None)

@@ -18,12 +18,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_homography import held_out_split  # noqa: E402
 from bench_matchers import WEIGHTS_HELP, load_vmatcher  # noqa: E402
 from vmatcher_hloc.evaluation import VMatcherPairs, evaluate_homography_folder  # noqa: E402
 from vmatcher_hloc.evaluation.metrics import pose_auc  # noqa: E402
-from vmatcher_hloc.train.trainer import load_config, split_sources, use_photo_folders  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 THRESHOLDS = (3, 5, 10)
 
 
@@ -38,11 +37,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    cfg = load_config(ROOT / args.config)
-    if args.data:
-        use_photo_folders(cfg.data, args.data)
-    _, val = split_sources(cfg.data, ROOT)
-    h = cfg.data.homography
+    val, h = held_out_split(args.config, args.data)
     names = ("first", "second")
     matchers = {n: VMatcherPairs(load_vmatcher("T", w, device="cpu", precision="fp32"))
                 for n, w in zip(names, args.weights)}
@@ -53,7 +48,8 @@ def main() -> None:
         for n in names:
             errors[n] += list(result.errors[n]["opencv"])
     first, second = (np.asarray(errors[n]) for n in names)
-    auc = {n: np.asarray(pose_auc(list(e), THRESHOLDS)) for n, e in (("first", first), ("second", second))}
+    auc = {"first": np.asarray(pose_auc(list(first), THRESHOLDS)),
+           "second": np.asarray(pose_auc(list(second), THRESHOLDS))}
     rng = np.random.default_rng(0)
     diffs = []
     for _ in range(args.bootstrap):
