@@ -16,7 +16,7 @@ A check is met when VMatcher's AUCs are at least SIFT's at every threshold. The 
 sacre_coeur registers all images with at least SIFT's points) is ``bench_mapping.py``.
 
     python benchmarks/bench_weights.py --photos ../shared/data [--weights shipped CANDIDATE.pt ...] \\
-        [--pairs 60] [--pose-scene DIR] [--skip-pose] [--work /tmp/bench_weights]
+        [--pairs 60] [--pose-scene DIR] [--checks zoom rotation pose] [--work /tmp/bench_weights]
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ HELD_OUT_PHOTOS = ("st_pauls_cathedral_*", "united_states_capitol_*")
 HELD_OUT_SKIMAGE = ("skimage:coffee", "skimage:chelsea", "skimage:astronaut")
 ZOOM_PER_VIEW = math.sqrt(2.5)
 ROTATIONS = (0, 90, 180, 270)
+CHECKS = ("zoom", "rotation", "pose")
 
 
 def held_out_images(photos: Path) -> list[str]:
@@ -71,14 +72,16 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=60, help="homography pairs per check (default 60)")
     parser.add_argument("--pose-scene", type=Path, default=None,
                         help="wide-baseline image folder (default PHOTOS/sacre_coeur/mapping)")
-    parser.add_argument("--skip-pose", action="store_true")
+    parser.add_argument("--checks", nargs="+", choices=CHECKS, default=list(CHECKS),
+                        help="which checks to run (default all): zoom = 1, rotation = 2, pose = 3")
     parser.add_argument("--work", type=Path, default=Path("/tmp/bench_weights"), help="SIFT models and reports")
     args = parser.parse_args()
     images = held_out_images(args.photos)
-    checks = [("homographies <= 45 deg, <= 2.5x", dict(max_angle=22.5), (0,)),
-              ("homographies <= 180 deg, <= 2.5x, rotation search", dict(max_angle=90.0), ROTATIONS)]
+    homography_checks = {"zoom": ("homographies <= 45 deg, <= 2.5x", dict(max_angle=22.5), (0,)),
+                         "rotation": ("homographies <= 180 deg, <= 2.5x, rotation search", dict(max_angle=90.0),
+                                      ROTATIONS)}
     rows = []
-    for title, geometry, rotations in checks:
+    for title, geometry, rotations in (homography_checks[c] for c in CHECKS[:2] if c in args.checks):
         matchers = {w: E.VMatcherPairs(load_model("T", w, "cpu", "fp32", rotations=list(rotations)))
                     for w in args.weights}
         result = E.evaluate_homography_folder(images, {**matchers, "SIFT": E.SiftPairs()}, args.pairs,
@@ -86,7 +89,7 @@ def main() -> None:
                                               **geometry)
         E.write_report(result, args.work / title.split(",")[0].replace(" ", "_").replace("<=", "le"))
         rows += [(title, w, aucs(result, w, "opencv"), aucs(result, "SIFT", "opencv")) for w in args.weights]
-    if not args.skip_pose:
+    if "pose" in args.checks:
         scene = args.pose_scene or args.photos / "sacre_coeur" / "mapping"
         model = sift_model(scene, args.work)
         matchers = {w: E.VMatcherPairs(load_model("T", w, "cpu", "fp32")) for w in args.weights}
