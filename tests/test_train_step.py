@@ -213,6 +213,8 @@ def test_shipped_configs_parse_and_lr_schedule():
     cfg = load_config(root / "configs/train_homography_t.yaml")
     assert cfg.model == "vmatcher-t" and cfg.data.homography["size"] == [256, 256]
     assert load_config(root / "configs/train_megadepth_t.yaml").data.kind == "megadepth"
+    kinds = {path.name: load_config(path).data.kind for path in sorted((root / "configs").glob("*.yaml"))}
+    assert kinds["train_mixed_t.yaml"] == "mixed" and kinds["finetune_zoom_t.yaml"] == "homography", kinds
     o = cfg.optim
     assert lr_at(0, o) == pytest.approx(o.lr * o.warmup_ratio)
     assert lr_at(o.warmup_steps, o) == pytest.approx(o.lr)
