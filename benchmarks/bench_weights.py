@@ -81,7 +81,7 @@ def main() -> None:
                          "rotation": ("homographies <= 180 deg, <= 2.5x, rotation search", dict(max_angle=90.0),
                                       ROTATIONS)}
     rows = []
-    for title, geometry, rotations in (homography_checks[c] for c in CHECKS[:2] if c in args.checks):
+    for title, geometry, rotations in (check for key, check in homography_checks.items() if key in args.checks):
         matchers = {w: E.VMatcherPairs(load_model("T", w, "cpu", "fp32", rotations=list(rotations)))
                     for w in args.weights}
         result = E.evaluate_homography_folder(images, {**matchers, "SIFT": E.SiftPairs()}, args.pairs,
