@@ -48,13 +48,13 @@ def main() -> None:
         for n in names:
             errors[n] += list(result.errors[n]["opencv"])
     first, second = (np.asarray(errors[n]) for n in names)
-    auc = {"first": np.asarray(pose_auc(list(first), THRESHOLDS)),
-           "second": np.asarray(pose_auc(list(second), THRESHOLDS))}
+    aucs = lambda e: np.asarray(pose_auc(list(e), THRESHOLDS))  # noqa: E731
+    auc = {"first": aucs(first), "second": aucs(second)}
     rng = np.random.default_rng(0)
     diffs = []
     for _ in range(args.bootstrap):
         i = rng.integers(0, len(first), len(first))
-        diffs.append(np.asarray(pose_auc(list(second[i]), THRESHOLDS)) - np.asarray(pose_auc(list(first[i]), THRESHOLDS)))
+        diffs.append(aucs(second[i]) - aucs(first[i]))
     low, high = np.percentile(diffs, [2.5, 97.5], axis=0)
     print(f"{len(first)} held-out pairs (seeds {', '.join(map(str, args.seeds))}), OpenCV RANSAC 3 px")
     for n, w in zip(names, args.weights):
