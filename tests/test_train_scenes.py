@@ -1,4 +1,4 @@
-"""Depth-supervised training scenes: synthetic and RGB-D frames -> MegaDepth layout -> correct ground truth;
+"""Depth-supervised training scenes: synthetic, RGB-D and SfM frames -> MegaDepth layout -> correct ground truth;
 the trainer's mixed kind draws depth and homography batches."""
 
 import numpy as np
@@ -8,8 +8,8 @@ from torch.utils.data import default_collate
 
 from vmatcher_hloc.synthetic import make_scene
 from vmatcher_hloc.train.datasets import MegaDepthDataset
-from vmatcher_hloc.train.scenes import (Frame, covisibility, resize_frame, splat_sparse, synthetic_frames,
-                                        write_scene)
+from vmatcher_hloc.train.scenes import (Frame, covisibility, interpolate_sparse, resize_frame, sfm_frames,
+                                        splat_sparse, synthetic_frames, write_scene)
 from vmatcher_hloc.train.supervision import cell_points, coarse_supervision
 
 
@@ -85,3 +85,49 @@ def test_trainer_mixed_kind_draws_both_sources(scene, tmp_path):
     assert t.step == 4
     with pytest.raises(TrainConfigError, match="homography_fraction"):
         Trainer(load_config(None, overrides + ["data.homography_fraction=1.0"]))
+
+
+def test_interpolate_sparse_is_exact_on_a_plane_and_leaves_long_triangles_empty():
+    rng = np.random.default_rng(0)
+    uv = rng.uniform(0, 99, (400, 2))
+    plane = lambda u, v: 0.5 + 0.001 * u - 0.0005 * v  # noqa: E731  inverse depth of a plane: affine in pixels
+    z = 1.0 / plane(uv[:, 0], uv[:, 1])
+    depth = interpolate_sparse(uv, z, (80, 100), max_edge=20)
+    ys, xs = np.nonzero(depth > 0)
+    assert len(ys) > 0.7 * 80 * 100
+    np.testing.assert_allclose(depth[ys, xs], 1.0 / plane(xs, ys), rtol=1e-5)
+    far = interpolate_sparse(np.array([[5.0, 5], [90, 5], [50, 70]]), np.ones(3), (80, 100), max_edge=20)
+    assert not far.any()  # one triangle with 85 px edges: not filled
+    tri = np.array([[5.0, 5], [15, 5], [10, 12]])
+    assert interpolate_sparse(tri, np.ones(3), (20, 20), max_edge=20).any()
+    assert not interpolate_sparse(tri, np.array([1.0, 1.0, 2.0]), (20, 20), max_edge=20).any()  # a depth edge
+
+
+def test_sfm_frames_put_the_true_depth_at_the_model_points(tmp_path):
+    """A COLMAP model (the synthetic scene's exact one) -> frames whose depth is the scene's depth where known,
+    in the resized image's integer-centred pixels, and ground truth that lands where the generator projects."""
+    scene = make_scene(num_views=3, image_size=(192, 144), arc_deg=30, seed=5, supersample=1)
+    files = scene.write(tmp_path / "syn", num_points=3000)
+    frames = list(sfm_frames(files.gt_model, files.images, max_side=128, splat_radius=0, max_edge=10))
+    assert [f.image.shape for f in frames] == [(96, 128, 3)] * 3
+    for i, f in enumerate(frames):
+        ys, xs = np.nonzero(f.depth > 0)
+        assert len(ys) > 0.3 * f.depth.size
+        true = scene.depth_at(i, np.stack([xs, ys], 1) * 1.5 + 0.75)  # integer centres -> COLMAP pixels at 192 px
+        rel = np.abs(f.depth[ys, xs] - true) / true
+        assert np.median(rel) < 1e-3 and np.mean(rel < 0.01) > 0.95
+    npz = write_scene(frames, tmp_path / "scenes", "sfm", min_overlap=0.05, max_overlap=1.0, sparse=True)
+    ds = MegaDepthDataset(tmp_path / "scenes", npz, img_resize=128, depth_pad=None, img_padding=False,
+                          symmetric=True)
+    assert len(ds) == 2 * len(ds.pairs) == 6
+    (i0, i1), _, _ = ds.pairs[0]
+    for k, (a, b) in ((0, (i0, i1)), (len(ds.pairs), (i1, i0))):  # a pair and its swapped twin
+        batch = default_collate([ds[k]])
+        h, w = batch["image0"].shape[-2] // 8, batch["image0"].shape[-1] // 8
+        spv = coarse_supervision(batch, (h, w), (h, w))
+        assert len(spv["spv_i_ids"]) > 30
+        world, ok = scene.lift(a, cell_points(spv["spv_i_ids"], w).numpy() * 1.5 + 0.75)
+        uv1, _ = scene.project(b, world[ok])
+        j_expected = np.round(((uv1 - 0.75) / 1.5) / 8)
+        assert ok.mean() > 0.95
+        assert (np.abs(j_expected - cell_points(spv["spv_j_ids"], w).numpy()[ok] / 8).max(1) == 0).mean() > 0.95

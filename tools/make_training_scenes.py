@@ -1,22 +1,60 @@
-"""Write depth-supervised training scenes (MegaDepth layout) from posed RGB-D folders and synthetic scenes.
+"""Write depth-supervised training scenes (MegaDepth layout) from posed RGB-D folders, synthetic scenes and
+photo collections made into pseudo ground truth by pycolmap's SIFT SfM.
 
     python tools/make_training_scenes.py --out runs/scenes --depth-posed DATA/depth_posed --synthetic 16
+    python tools/make_training_scenes.py --out runs/sfm_scenes --sfm "sceaux=DATA/sceaux_castle/*.jpg" \
+        "san_marco=DATA/phototourism/piazza_san_marco_*.jpg"
 
 Writes OUT/<scene>/{images,depths}/ and OUT/index/<scene>.npz (see ``vmatcher_hloc.train.scenes``), and prints
 the pairs per overlap bin of each scene. Sparse-depth folders (LiDAR) are splatted; 7-Scenes depth is
-registered to its colour camera.
+registered to its colour camera. ``--sfm NAME=GLOB`` runs SIFT extraction, exhaustive matching and incremental
+mapping on the matched photos (a camera per image unless they share EXIF), undistorts the largest model to
+pinhole cameras and supervises at its 3-D points (``vmatcher_hloc.train.scenes.sfm_frames``).
 """
 
 from __future__ import annotations
 
 import argparse
+import glob
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
 
 from vmatcher_hloc.synthetic import make_scene
-from vmatcher_hloc.train.scenes import depth_posed_frames, overlap_histogram, synthetic_frames, write_scene
+from vmatcher_hloc.train.scenes import depth_posed_frames, overlap_histogram, sfm_frames, synthetic_frames, write_scene
+
+
+def sift_sfm(pattern: str, work: Path) -> Path | None:
+    """pycolmap's SIFT SfM of the photos matching ``pattern``, largest model undistorted into ``work/undistorted``
+    (None, with a warning, when SIFT finds no model: such a collection yields no pseudo ground truth)."""
+    import pycolmap
+
+    paths = sorted(Path(p).resolve() for p in glob.glob(pattern))
+    if len(paths) < 2:
+        raise SystemExit(f"--sfm {pattern}: needs at least 2 photos, found {len(paths)}")
+    root = Path(os.path.commonpath([p.parent for p in paths]))
+    names = [str(p.relative_to(root)) for p in paths]
+    undistorted = work / "undistorted"
+    if (undistorted / "sparse" / "images.bin").exists():
+        return undistorted
+    work.mkdir(parents=True, exist_ok=True)
+    database = work / "database.db"
+    database.unlink(missing_ok=True)
+    pycolmap.extract_features(database, root, image_names=names)
+    pycolmap.match_exhaustive(database)
+    models = pycolmap.incremental_mapping(database, root, work / "sparse")
+    if not models:
+        logging.warning("--sfm %s: SIFT SfM found no model; skipped", pattern)
+        return None
+    largest = max(models.values(), key=lambda m: m.num_reg_images())
+    (work / "largest").mkdir(exist_ok=True)
+    largest.write(work / "largest")
+    logging.info("%s: %d / %d photos registered, %d points", pattern, largest.num_reg_images(), len(paths),
+                 largest.num_points3D())
+    pycolmap.undistort_images(undistorted, work / "largest", root)
+    return undistorted
 
 
 def main() -> None:
@@ -24,6 +62,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--depth-posed", type=Path, help="folder of RGB-D sequence folders with meta.npz")
     parser.add_argument("--exclude", nargs="*", default=[], help="sequence folders to leave out (held out)")
+    parser.add_argument("--sfm", nargs="*", default=[], metavar="NAME=GLOB",
+                        help="photo collections to make into SIFT-SfM pseudo ground truth (quote the glob)")
+    parser.add_argument("--sfm-splat", type=int, default=3, help="splat radius of SfM points, output pixels")
+    parser.add_argument("--sfm-max-edge", type=float, default=24.0,
+                        help="interpolate SfM depth over triangles with edges up to this (output pixels; 0: off)")
     parser.add_argument("--synthetic", type=int, default=0, help="number of synthetic scenes")
     parser.add_argument("--views", type=int, default=10, help="views per synthetic scene")
     parser.add_argument("--max-side", type=int, default=640)
@@ -41,6 +84,17 @@ def main() -> None:
                                         register_7scenes=folder.name.startswith("7scenes"))
             written.append(write_scene(frames, args.out, folder.name, min_overlap=0.05 if sparse else 0.1,
                                        max_pairs=args.max_pairs, seed=args.seed))
+    for item in args.sfm:
+        name, sep, pattern = item.partition("=")
+        if not sep or not name or not pattern:
+            raise SystemExit(f"--sfm {item!r}: expected NAME=GLOB")
+        undistorted = sift_sfm(pattern, args.out / "sfm_work" / name)
+        if undistorted is None:
+            continue
+        frames = sfm_frames(undistorted / "sparse", undistorted / "images", args.max_side, args.sfm_splat,
+                            args.sfm_max_edge)
+        written.append(write_scene(frames, args.out, f"sfm_{name}", min_overlap=0.05, max_overlap=1.0,
+                                   max_pairs=args.max_pairs, seed=args.seed, sparse=True))
     rng = np.random.default_rng(args.seed)
     for k in range(args.synthetic):
         scene = make_scene(num_views=args.views, image_size=(args.max_side, args.max_side * 3 // 4),

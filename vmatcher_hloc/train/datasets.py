@@ -274,11 +274,13 @@ class MegaDepthDataset(Dataset):
     ``poses`` world-to-camera 4x4, ``pair_infos`` = [((i0, i1), overlap, central_matches), ...]), with paths
     relative to ``root_dir``. Images: longest side ``img_resize``, floored to /8, zero-padded square with
     masks at 1/8; depth padded to ``depth_pad``; ``scale0``/``scale1`` map resized to original pixels.
+    ``symmetric`` also serves every pair in the swapped order (indices ``len(pairs)`` and up), which doubles a
+    small scene's distinct samples.
     """
 
     def __init__(self, root_dir: str | Path, npz_path: str | Path, min_overlap_score: float = 0.0,
                  max_overlap_score: float = 1.0, img_resize: int | None = 832, img_padding: bool = True,
-                 depth_pad: int | None = 2000, coarse_scale: float = 0.125):
+                 depth_pad: int | None = 2000, coarse_scale: float = 0.125, symmetric: bool = False):
         self.root = Path(root_dir)
         self.scene_id = Path(npz_path).stem
         try:
@@ -292,12 +294,15 @@ class MegaDepthDataset(Dataset):
         self.pairs = [p for p in info["pair_infos"] if min_overlap_score < p[1] <= max_overlap_score]
         self.img_resize, self.img_padding, self.depth_pad = img_resize, img_padding, depth_pad
         self.coarse_scale = coarse_scale
+        self.symmetric = symmetric
 
     def __len__(self) -> int:
-        return len(self.pairs)
+        return len(self.pairs) * (2 if self.symmetric else 1)
 
     def __getitem__(self, idx: int) -> dict:
-        (i0, i1), overlap, _ = self.pairs[idx]
+        (i0, i1), overlap, _ = self.pairs[idx % len(self.pairs)]
+        if idx >= len(self.pairs):
+            i0, i1 = i1, i0
         data: dict = {"dataset_name": "MegaDepth", "scene_id": self.scene_id, "pair_id": idx}
         masks = []
         for k, i in (("0", i0), ("1", i1)):

@@ -15,6 +15,8 @@ Sources:
 - :func:`depth_posed_frames`: a folder with ``meta.npz`` (``names``, ``K``, ``T_c2w``, ``depth_scale``) and
   colour/depth PNG or JPEG files, the layout of common RGB-D captures (sparse LiDAR depth is splatted).
 - :func:`synthetic_frames`: views of :func:`vmatcher_hloc.synthetic.make_scene` with their exact depth.
+- :func:`sfm_frames`: an undistorted (pinhole) COLMAP model of a photo collection, e.g. pycolmap's SIFT SfM:
+  pseudo ground truth whose depth is known only at the model's 3-D points (sparse, splatted).
 """
 
 from __future__ import annotations
@@ -71,6 +73,43 @@ def splat_sparse(depth: np.ndarray, radius: int) -> np.ndarray:
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
     grown = cv2.dilate(inv, kernel)  # max inverse depth = nearest surface
     return np.where(grown > 0, 1.0 / np.maximum(grown, 1e-12), 0).astype(np.float32)
+
+
+def interpolate_sparse(uv: np.ndarray, z: np.ndarray, shape: tuple[int, int], max_edge: float,
+                       max_depth_ratio: float = 1.1) -> np.ndarray:
+    """Depth map (H, W) from depths ``z`` at pixels ``uv`` (n, 2): inverse depth interpolated linearly over the
+    Delaunay triangles of the points whose edges are all at most ``max_edge`` pixels and whose corner depths
+    differ by at most ``max_depth_ratio``, 0 elsewhere.
+
+    Inverse depth is affine in the pixel coordinates on a plane, so a triangle lying on one planar facet is
+    filled exactly; the two limits keep triangles from spanning depth discontinuities.
+    """
+    from scipy.spatial import Delaunay, QhullError
+
+    h, w = shape
+    depth = np.zeros((h, w), np.float32)
+    if len(z) < 3:
+        return depth
+    try:
+        tri = Delaunay(uv)
+    except QhullError:  # all points on a line
+        return depth
+    corners = uv[tri.simplices]  # (t, 3, 2)
+    edges = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=-1).max(1)
+    zt = z[tri.simplices]
+    keep = (edges <= max_edge) & (zt.max(1) <= max_depth_ratio * zt.min(1))
+    ys, xs = np.mgrid[0:h, 0:w]
+    pix = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    simplex = tri.find_simplex(pix)
+    inside = simplex >= 0
+    inside[inside] = keep[simplex[inside]]
+    s = simplex[inside]
+    T = tri.transform[s]  # (m, 3, 2): barycentric coordinates of p are T[:2] @ (p - T[2])
+    b = np.einsum("mij,mj->mi", T[:, :2], pix[inside] - T[:, 2])
+    bary = np.concatenate([b, 1 - b.sum(1, keepdims=True)], 1)
+    inv = (bary * (1.0 / z[tri.simplices[s]])).sum(1)
+    depth.ravel()[np.flatnonzero(inside)] = (1.0 / inv).astype(np.float32)
+    return depth
 
 
 def _read(path: Path, flags: int) -> np.ndarray:
@@ -148,10 +187,71 @@ def synthetic_frames(scene) -> Iterator[Frame]:
         yield Frame(Path(view.name).stem.replace("/", "_"), rgb, depth.astype(np.float32), K, T)
 
 
-def covisibility(a: Frame, b: Frame, step: int = 8, rel_tol: float = 0.1) -> float:
-    """Share of a's depth-valid grid pixels that land inside b with a consistent depth (or unknown depth in b)."""
+def sfm_frames(model_dir: str | Path, image_dir: str | Path, max_side: int = 640, splat_radius: int = 3,
+               max_edge: float = 0.0, max_error: float = 1.0, min_track_length: int = 2) -> Iterator[Frame]:
+    """Frames of an undistorted COLMAP model (pinhole cameras, as ``pycolmap.undistort_images`` writes).
+
+    Each image's depth is its camera's depth of the 3-D points it observes, placed at their projections in
+    the image resized to ``max_side``: splatted over ``splat_radius`` pixels, and, with ``max_edge`` > 0,
+    also interpolated over the small triangles between them (:func:`interpolate_sparse`). Points with a mean
+    reprojection error above ``max_error`` px or fewer than ``min_track_length`` observations are left out.
+    Elsewhere the depth is unknown (0), so supervision lands only near points seen in both images.
+    """
+    import pycolmap
+
+    model = pycolmap.Reconstruction(str(model_dir))
+    image_dir = Path(image_dir)
+    for image_id in sorted(model.images):
+        im = model.images[image_id]
+        cam = model.cameras[im.camera_id]
+        if cam.model_name not in ("PINHOLE", "SIMPLE_PINHOLE"):
+            raise ImageError(f"{model_dir}: image {im.name} has a {cam.model_name} camera; "
+                             "undistort the model first (pycolmap.undistort_images)")
+        image = cv2.cvtColor(_read(image_dir / im.name, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        h, w = image.shape[:2]
+        if (w, h) != (cam.width, cam.height):
+            raise ImageError(f"{image_dir / im.name}: {w}x{h} does not match its camera ({cam.width}x{cam.height})")
+        s = min(1.0, max_side / max(h, w))
+        size = (int(round(w * s)), int(round(h * s)))
+        if s < 1:
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        sx, sy = size[0] / w, size[1] / h
+        K = np.asarray(cam.calibration_matrix(), np.float64).copy()
+        # COLMAP puts pixel centres at +0.5; Frame's K has them at integers, in the resized image
+        K[0, 0] *= sx
+        K[1, 1] *= sy
+        K[0, 2] = K[0, 2] * sx - 0.5
+        K[1, 2] = K[1, 2] * sy - 0.5
+        T = np.eye(4)
+        T[:3] = im.cam_from_world().matrix()
+        xyz = np.array([model.points3D[p.point3D_id].xyz for p in im.points2D
+                        if p.has_point3D() and model.points3D[p.point3D_id].error <= max_error
+                        and model.points3D[p.point3D_id].track.length() >= min_track_length]).reshape(-1, 3)
+        cam_pts = xyz @ T[:3, :3].T + T[:3, 3]
+        z = cam_pts[:, 2]
+        uv = cam_pts @ K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = uv[:, :2] / uv[:, 2:]
+        u, v = np.round(np.nan_to_num(xy[:, 0], nan=-1)).astype(int), np.round(np.nan_to_num(xy[:, 1], nan=-1)).astype(int)
+        ok = (z > 0) & (u >= 0) & (u < size[0]) & (v >= 0) & (v < size[1])
+        depth = np.full((size[1], size[0]), np.inf, np.float32)
+        np.minimum.at(depth, (v[ok], u[ok]), z[ok].astype(np.float32))
+        depth[np.isinf(depth)] = 0
+        depth = splat_sparse(depth, splat_radius)
+        if max_edge > 0:
+            filled = interpolate_sparse(xy[ok], z[ok], depth.shape, max_edge)
+            depth = np.where(filled > 0, filled, depth)
+        yield Frame(Path(im.name).stem.replace("/", "_"), image, depth, K, T)
+
+
+def covisibility(a: Frame, b: Frame, step: int = 8, rel_tol: float = 0.1, sparse: bool = False) -> float:
+    """Share of a's depth-valid grid pixels that land inside b with a consistent depth (or unknown depth in b).
+
+    ``sparse`` (depth known only at scattered points): unknown depth in b does not count as seen, and every
+    valid pixel of a is tested rather than a grid, so the share is that of a's points that b sees too.
+    """
     h, w = a.depth.shape
-    ys, xs = np.mgrid[step // 2:h:step, step // 2:w:step]
+    ys, xs = np.mgrid[0:h, 0:w] if sparse else np.mgrid[step // 2:h:step, step // 2:w:step]
     d = a.depth[ys, xs].ravel()
     valid = d > 0
     if not valid.any():
@@ -168,16 +268,18 @@ def covisibility(a: Frame, b: Frame, step: int = 8, rel_tol: float = 0.1) -> flo
     seen = np.zeros(len(z), bool)
     idx = np.flatnonzero(inside)
     db = b.depth[np.round(uv[1, idx]).astype(int), np.round(uv[0, idx]).astype(int)]
-    seen[idx] = (db == 0) | (np.abs(db - z[idx]) < rel_tol * db)
+    consistent = np.abs(db - z[idx]) < rel_tol * db
+    seen[idx] = consistent & (db > 0) if sparse else consistent | (db == 0)
     return float(seen.sum() / valid.sum())
 
 
 def write_scene(frames: Iterable[Frame], root: str | Path, scene_id: str, min_overlap: float = 0.1,
-                max_overlap: float = 0.95, max_pairs: int | None = None, seed: int = 0) -> Path:
+                max_overlap: float = 0.95, max_pairs: int | None = None, seed: int = 0,
+                sparse: bool = False) -> Path:
     """Write ``frames`` as one MegaDepth-layout scene under ``root``; returns the scene-info ``.npz`` path.
 
     Pairs are all (i < j) with ``min_overlap <= overlap <= max_overlap``; with ``max_pairs``, a seeded random
-    subset.
+    subset. ``sparse``: the depth is known only at scattered points (see :func:`covisibility`).
     """
     import h5py
 
@@ -201,7 +303,8 @@ def write_scene(frames: Iterable[Frame], root: str | Path, scene_id: str, min_ov
     pairs = []
     for i in range(len(frames)):
         for j in range(i + 1, len(frames)):
-            overlap = min(covisibility(frames[i], frames[j]), covisibility(frames[j], frames[i]))
+            overlap = min(covisibility(frames[i], frames[j], sparse=sparse),
+                          covisibility(frames[j], frames[i], sparse=sparse))
             if min_overlap <= overlap <= max_overlap:
                 pairs.append(((i, j), overlap, None))
     if max_pairs is not None and len(pairs) > max_pairs:

@@ -64,7 +64,8 @@ class DataConfig:
     val_seed: int = 12345
     epoch_length: int = 100000
     # kind 'megadepth': {root: DIR, npz: [scene.npz or a folder of them], min_overlap_score, img_resize,
-    # depth_pad}; validation still uses homographies of the held-out ``sources`` (if any)
+    # depth_pad, symmetric (also serve each pair swapped)}; validation still uses homographies of the held-out
+    # ``sources`` (if any)
     megadepth: dict[str, Any] = field(default_factory=dict)
     # kind 'mixed': depth pairs of ``megadepth`` plus homography pairs of the training ``sources``; this share
     # of batches are homography pairs (keeps planar accuracy while the depth pairs teach 3-D parallax)
@@ -108,7 +109,8 @@ def megadepth_dataset(md: dict[str, Any], base: Path) -> torch.utils.data.Concat
     if not files:
         raise TrainConfigError(f"data.megadepth.npz: no scene-info .npz files in {md['npz']}")
     scenes = [MegaDepthDataset(resolve(md["root"]), f, md.get("min_overlap_score", 0.0),
-                               img_resize=md.get("img_resize", 832), depth_pad=md.get("depth_pad", 2000))
+                               img_resize=md.get("img_resize", 832), depth_pad=md.get("depth_pad", 2000),
+                               symmetric=md.get("symmetric", False))
               for f in files]
     return torch.utils.data.ConcatDataset([s for s in scenes if len(s)])
 
