@@ -16,7 +16,8 @@ Sources:
   colour/depth PNG or JPEG files, the layout of common RGB-D captures (sparse LiDAR depth is splatted).
 - :func:`synthetic_frames`: views of :func:`vmatcher_hloc.synthetic.make_scene` with their exact depth.
 - :func:`sfm_frames`: an undistorted (pinhole) COLMAP model of a photo collection, e.g. pycolmap's SIFT SfM:
-  pseudo ground truth whose depth is known only at the model's 3-D points (sparse, splatted).
+  pseudo ground truth whose depth is known only near the model's 3-D points (splatted, and interpolated
+  over small planar triangles between them).
 """
 
 from __future__ import annotations
@@ -232,7 +233,7 @@ def sfm_frames(model_dir: str | Path, image_dir: str | Path, max_side: int = 640
         uv = cam_pts @ K.T
         with np.errstate(divide="ignore", invalid="ignore"):
             xy = uv[:, :2] / uv[:, 2:]
-        u, v = np.round(np.nan_to_num(xy[:, 0], nan=-1)).astype(int), np.round(np.nan_to_num(xy[:, 1], nan=-1)).astype(int)
+        u, v = np.round(np.nan_to_num(xy, nan=-1)).astype(int).T
         ok = (z > 0) & (u >= 0) & (u < size[0]) & (v >= 0) & (v < size[1])
         depth = np.full((size[1], size[0]), np.inf, np.float32)
         np.minimum.at(depth, (v[ok], u[ok]), z[ok].astype(np.float32))
