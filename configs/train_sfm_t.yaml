@@ -8,6 +8,8 @@
 #       --resume vmatcher_hloc/weights/vmatcher-t_homography.pt
 # and continue with --resume runs/train_sfm_t/last.ckpt. (The other collections here, a few photos each, give
 # SIFT no model or a few dozen points.)
+# The run in docs/MODEL_CARD.md ("What was tried") switched to --set data.homography_fraction=0.65 after 248
+# steps, then ran a fine-stage phase of configs/finetune_zoom_t.yaml.
 model: vmatcher-t
 model_overrides: {subpixel: softargmax}  # the shipped file's sub-pixel mode
 run_dir: runs/train_sfm_t
