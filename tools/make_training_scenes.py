@@ -3,12 +3,12 @@ photo collections made into pseudo ground truth by pycolmap's SIFT SfM.
 
     python tools/make_training_scenes.py --out runs/scenes --depth-posed DATA/depth_posed --synthetic 16
     python tools/make_training_scenes.py --out runs/sfm_scenes --sfm "sceaux=DATA/sceaux_castle/*.jpg" \
-        "san_marco=DATA/phototourism/piazza_san_marco_*.jpg"
+        "maupertuis=DATA/kapture_samples/maupertuis_openMVG/images/*.jpg"
 
 Writes OUT/<scene>/{images,depths}/ and OUT/index/<scene>.npz (see ``vmatcher_hloc.train.scenes``), and prints
 the pairs per overlap bin of each scene. Sparse-depth folders (LiDAR) are splatted; 7-Scenes depth is
 registered to its colour camera. ``--sfm NAME=GLOB`` runs SIFT extraction, exhaustive matching and incremental
-mapping on the matched photos (a camera per image unless they share EXIF), undistorts the largest model to
+mapping on the matched photos (pycolmap's default camera mode), undistorts the largest model to
 pinhole cameras and supervises at its 3-D points (``vmatcher_hloc.train.scenes.sfm_frames``).
 """
 
