@@ -6,6 +6,11 @@ and for VMatcher (exhaustive pairs, dense matching at ``--resize-max``, the same
 
     python benchmarks/bench_mapping.py --scenes data/sacre_coeur/mapping data/sceaux_castle \\
         --variant T --weights shipped --resize-max 1024 --outputs outputs/bench_mapping
+
+COLMAP's incremental mapper is not repeatable with several threads: on the same matches the point count of
+sacre_coeur varies by a factor of two between runs. ``--repeats N`` reruns the mapping stage N times on the
+same matches (VMatcher's dense matching and SIFT's features and matches are computed once) and prints every
+run and the median, so two weights files are compared on medians, not on one draw.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import argparse
 import json
 import platform
 import shutil
+import statistics
 import subprocess
 import time
 from pathlib import Path
@@ -33,8 +39,9 @@ def cpu_name() -> str:
         return platform.processor() or "unknown CPU"
 
 
-def sift_pipeline(image_dir: Path, names: list[str], out: Path) -> dict:
-    """pycolmap's SIFT SfM with default options; returns the model's summary and seconds per stage."""
+def sift_pipeline(image_dir: Path, names: list[str], out: Path, repeats: int = 1) -> list[dict]:
+    """pycolmap's SIFT SfM with default options, the mapping stage run ``repeats`` times on the same
+    database; per run, the model's summary and seconds per stage (features and matching: the first run's)."""
     import pycolmap
 
     if out.exists():
@@ -48,13 +55,26 @@ def sift_pipeline(image_dir: Path, names: list[str], out: Path) -> dict:
     t = time.perf_counter()
     pycolmap.match_exhaustive(database)
     seconds["matching"] = time.perf_counter() - t
-    t = time.perf_counter()
-    models = pycolmap.incremental_mapping(database, image_dir, out / "models")
-    seconds["mapping"] = time.perf_counter() - t
-    if not models:
-        return {"model": None, "seconds": seconds, "num_input_images": len(names)}
-    best = max(models.values(), key=lambda r: r.num_reg_images())
-    return {"model": str(out), **summarize(best, len(names)), "seconds": seconds}
+    runs = []
+    for run in range(repeats):
+        models_dir = out / f"models_{run}"
+        t = time.perf_counter()
+        models = pycolmap.incremental_mapping(database, image_dir, models_dir)
+        run_seconds = {**seconds, "mapping": time.perf_counter() - t}
+        if not models:
+            runs.append({"model": None, "seconds": run_seconds, "num_input_images": len(names)})
+            continue
+        best = max(models.values(), key=lambda r: r.num_reg_images())
+        runs.append({"model": str(models_dir), **summarize(best, len(names)), "seconds": run_seconds})
+    return runs
+
+
+def spread(method: str, scene: str, runs: list[dict]) -> str:
+    """One line: the median, least and most points over the runs, and how many registered every image."""
+    points = sorted(r.get("num_points3D", 0) if r.get("model") else 0 for r in runs)
+    complete = sum(1 for r in runs if r.get("model") and r["num_reg_images"] == r["num_input_images"])
+    return (f"{scene}, {method}: {len(runs)} runs, points median {statistics.median(points):.0f} "
+            f"(min {points[0]}, max {points[-1]}), all images registered in {complete} / {len(runs)}")
 
 
 def row(method: str, scene: str, s: dict) -> str:
@@ -76,24 +96,37 @@ def main() -> None:
     parser.add_argument("--conf", default="vmatcher_mapping",
                         help="hloc-style conf (default: the one `vmatcher-hloc map` uses)")
     parser.add_argument("--skip-sift", action="store_true")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="mapping runs per method on the same matches (the mapper varies run to run)")
     args = parser.parse_args()
-    rows, results = [], {}
+    if args.repeats < 1:
+        parser.error("--repeats must be at least 1")
+    rows, spreads, results = [], [], {}
     for scene in args.scenes:
         names, _ = list_images(scene)
         key = scene.name if scene.name != "mapping" else scene.parent.name
         out = args.outputs / key
         results[key] = {}
+        methods = {}
         if not args.skip_sift:
-            results[key]["sift"] = sift_pipeline(scene, names, out / "sift")
-            rows.append(row("pycolmap SIFT", key, results[key]["sift"]))
-        results[key]["vmatcher"] = map_images(scene, out / "vmatcher", conf=args.conf, variant=args.variant,
-                                              weights=args.weights, resize_max=args.resize_max)
-        rows.append(row(f"VMatcher-{args.variant} ({args.weights})", key, results[key]["vmatcher"]))
-        print(rows[-1], flush=True)
+            methods["pycolmap SIFT"] = results[key]["sift"] = sift_pipeline(scene, names, out / "sift", args.repeats)
+            rows.extend(row("pycolmap SIFT", key, r) for r in methods["pycolmap SIFT"])
+            print("\n".join(rows[-args.repeats:]), flush=True)
+        name = f"VMatcher-{args.variant} ({args.weights})"
+        methods[name] = results[key]["vmatcher"] = []
+        for _ in range(args.repeats):  # reruns reuse the dense matches in the HDF5 files
+            methods[name].append(map_images(scene, out / "vmatcher", conf=args.conf, variant=args.variant,
+                                            weights=args.weights, resize_max=args.resize_max))
+            rows.append(row(name, key, methods[name][-1]))
+            print(rows[-1], flush=True)
+        if args.repeats > 1:
+            spreads.extend(spread(method, key, runs) for method, runs in methods.items())
     print(f"\n{cpu_name()}, resize_max {args.resize_max}, conf {args.conf}\n")
     print("| scene | method | registered | points | track length | reproj. px | time (s per stage) |")
     print("|---|---|---|---|---|---|---|")
     print("\n".join(rows))
+    if spreads:
+        print("\n" + "\n".join(spreads))
     args.outputs.mkdir(parents=True, exist_ok=True)
     (args.outputs / "results.json").write_text(json.dumps(results, indent=2, default=str))
 
