@@ -1,15 +1,15 @@
-# Fine-tune the shipped VMatcher-T on real 3-D parallax from photo collections made into pseudo ground truth by
-# pycolmap's SIFT SfM (depth known near the model's 3-D points, interpolated over small triangles between them),
-# mixed with the shipped recipe's homography pairs. sacre_coeur (the pose check's scene) is never an SfM scene.
-# Whole network, the shipped file's sub-pixel mode and loss. Relative paths resolve against the repository root:
+# Fine-tune VMatcher-T on real 3-D parallax from photo collections made into pseudo ground truth by pycolmap's
+# SIFT SfM (depth known near the model's 3-D points, interpolated over small triangles between them), mixed
+# with homography pairs. sacre_coeur (the pose check's scene) is never an SfM scene. Whole network, the
+# shipped file's sub-pixel mode and loss. Relative paths resolve against the repository root:
 #   python tools/make_training_scenes.py --out runs/sfm_scenes --max-side 640 \
 #       --sfm "sceaux=PHOTOS/sceaux_castle/*.jpg" "maupertuis=PHOTOS/kapture_samples/maupertuis_openMVG/images/*.jpg"
-#   vmatcher-hloc train --config configs/train_sfm_t.yaml --data PHOTOS \
-#       --resume vmatcher_hloc/weights/vmatcher-t_homography.pt
+#   vmatcher-hloc train --config configs/train_sfm_t.yaml --data PHOTOS --resume WEIGHTS.pt
 # and continue with --resume runs/train_sfm_t/last.ckpt. (The other collections here, a few photos each, give
 # SIFT no model or a few dozen points.)
-# The run in docs/MODEL_CARD.md ("What was tried") switched to --set data.homography_fraction=0.65 after 248
-# steps, then ran a fine-stage phase of configs/finetune_zoom_t.yaml.
+# The shipped file (step 6486) came from step 5470 through two runs of this config, each followed by a
+# fine-stage phase of configs/finetune_zoom_t.yaml; the second with --set data.homography_fraction=0.65
+# --set data.homography.max_angle=35.0. The commands are in docs/MODEL_CARD.md ("Optimisation recipe").
 model: vmatcher-t
 model_overrides: {subpixel: softargmax}  # the shipped file's sub-pixel mode
 run_dir: runs/train_sfm_t

@@ -57,7 +57,7 @@ MODELS: dict[str, ModelSpec] = {spec.variant: spec for spec in (
     ModelSpec("vmatcher-t", "T", dict(num_layers=14),
               official=OfficialSource("1TRiKdPhGjpQ1F2_O9KJ8CyaPffWfNf61", "vmatcher-t_official.ckpt"),
               shipped=ShippedWeights("vmatcher-t_homography.pt",
-                                     "single photos under random homographies (docs/MODEL_CARD.md)")),
+                                     "homographies of single photos + SIFT-SfM pseudo ground truth (docs/MODEL_CARD.md)")),
     ModelSpec("vmatcher-b-bi", "B-Bi", dict(num_layers=24, bidirectional=True)),
     ModelSpec("vmatcher-t-bi", "T-Bi", dict(num_layers=14, bidirectional=True)),
 )}
