@@ -10,7 +10,8 @@ and for VMatcher (exhaustive pairs, dense matching at ``--resize-max``, the same
 COLMAP's incremental mapper is not repeatable with several threads: on the same matches the point count of
 sacre_coeur varies by a factor of two between runs. ``--repeats N`` reruns the mapping stage N times on the
 same matches (VMatcher's dense matching and SIFT's features and matches are computed once) and prints every
-run and the median, so two weights files are compared on medians, not on one draw.
+run and the median, so two weights files are compared on medians, not on one draw. "suspect" counts the
+registered images whose intrinsics are implausible by COLMAP's own limits or that observe no 3-D point.
 """
 
 from __future__ import annotations
@@ -73,8 +74,10 @@ def spread(method: str, scene: str, runs: list[dict]) -> str:
     """One line: the median, least and most points over the runs, and how many registered every image."""
     points = sorted(r.get("num_points3D", 0) if r.get("model") else 0 for r in runs)
     complete = sum(1 for r in runs if r.get("model") and r["num_reg_images"] == r["num_input_images"])
+    suspect = sum(1 for r in runs if r.get("suspect_images"))
     return (f"{scene}, {method}: {len(runs)} runs, points median {statistics.median(points):.0f} "
-            f"(min {points[0]}, max {points[-1]}), all images registered in {complete} / {len(runs)}")
+            f"(min {points[0]}, max {points[-1]}), all images registered in {complete} / {len(runs)}, "
+            f"with suspect images (implausible intrinsics or no points) in {suspect} / {len(runs)}")
 
 
 def row(method: str, scene: str, s: dict) -> str:
@@ -82,7 +85,8 @@ def row(method: str, scene: str, s: dict) -> str:
     total = sum(s["seconds"].values())
     if s.get("model") is None:
         return f"| {scene} | {method} | 0 / {s['num_input_images']} | - | - | - | {total:.0f} s ({secs}) |"
-    return (f"| {scene} | {method} | {s['num_reg_images']} / {s['num_input_images']} | {s['num_points3D']} | "
+    suspect = f" ({len(s['suspect_images'])} suspect)" if s.get("suspect_images") else ""
+    return (f"| {scene} | {method} | {s['num_reg_images']} / {s['num_input_images']}{suspect} | {s['num_points3D']} | "
             f"{s['mean_track_length']:.2f} | {s['mean_reprojection_error']:.2f} | {total:.0f} s ({secs}) |")
 
 

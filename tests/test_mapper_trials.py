@@ -9,17 +9,22 @@ from vmatcher_hloc.sfm import reconstruction
 
 
 class FakeModel:
-    def __init__(self, images: int, points: int):
-        self.images, self.points = images, points
+    def __init__(self, images: int, points: int, suspect: int = 0):
+        self.registered, self.points, self.suspect = images, points, suspect
 
     def num_reg_images(self) -> int:
-        return self.images
+        return self.registered
 
     def num_points3D(self) -> int:
         return self.points
 
     def write(self, path) -> None:
         (Path(path) / "points.txt").write_text(str(self.points))
+
+
+@pytest.fixture(autouse=True)
+def fake_suspects(monkeypatch):
+    monkeypatch.setattr(reconstruction, "suspect_images", lambda model: [f"s{k}.jpg" for k in range(model.suspect)])
 
 
 @pytest.fixture
@@ -78,3 +83,15 @@ def test_stops_at_a_complete_model_and_respects_a_user_seed(monkeypatch, databas
     seeds = fake_runs(monkeypatch, [{0: FakeModel(2, 56)}])
     reconstruction.map_with_trials(database, tmp_path, tmp_path / "models", trials=1)
     assert len(seeds) == 1
+
+
+def test_a_run_with_suspect_images_is_not_complete(monkeypatch, database, tmp_path):
+    runs = [{0: FakeModel(5, 2300, suspect=1)}, {0: FakeModel(5, 630, suspect=5)}, {0: FakeModel(5, 2100)},
+            {0: FakeModel(5, 2500)}]
+    seeds = fake_runs(monkeypatch, runs)
+    models = reconstruction.map_with_trials(database, tmp_path, tmp_path / "models", trials=4)
+    assert seeds == [0, 1, 2]  # the first two register all 5 images, but not soundly: tried again
+    assert models is runs[2]
+    seeds = fake_runs(monkeypatch, [{0: FakeModel(5, 2300, suspect=1)}, {0: FakeModel(5, 2600, suspect=2)}])
+    models = reconstruction.map_with_trials(database, tmp_path, tmp_path / "models", trials=2)
+    assert seeds == [0, 1] and models[0].points == 2300  # 4 sound images beat 3, whatever the points

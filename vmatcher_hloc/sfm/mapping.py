@@ -192,6 +192,11 @@ def format_summary(summary: dict[str, Any]) -> str:
              f"model: {summary['model']}" + (f" ({len(summary['models'])} models found)"
                                              if len(summary["models"]) > 1 else ""),
              f"time: {seconds}"]
+    if summary.get("suspect_images"):
+        suspect = summary["suspect_images"]
+        lines.insert(1, f"warning: {len(suspect)} of the registered images have implausible intrinsics (focal "
+                        f"length outside 0.1-10x the image size or distortion beyond 1) or no 3-D points, so "
+                        f"their poses are not to be trusted: {', '.join(suspect)}")
     if "picture" in summary:
         lines.append(f"picture: {summary['picture']}  interactive: {summary['html']}")
     return "\n".join(lines)

@@ -30,7 +30,7 @@ from .database import (OptionsError, OutputCapture, check_pairs, create_empty_db
                        estimation_and_geometric_verification, get_image_ids, import_features, import_images,
                        import_matches, make_options, parse_option_args, to_camera_mode, 
                        write_colmap_pairs)
-from .summary import summarize
+from .summary import summarize, suspect_images
 
 logger = logging.getLogger(__name__)
 
@@ -130,8 +130,10 @@ def _seeded(mapper: str, options: Any, seed: int) -> Any:
 def map_with_trials(database_path: Path, image_dir: Path, models_path: Path, mapper: str = "incremental",
                     options: Union[None, Mapping[str, Any], Any] = None, verbose: bool = False,
                     trials: int = DEFAULT_MAPPER_TRIALS) -> dict[int, "pycolmap.Reconstruction"]:
-    """The incremental mapper run with random seeds 0, 1, ... until a model registers every image, at most
-    ``trials`` times; the run whose largest model registers most images (then has most points) is kept.
+    """The incremental mapper run with random seeds 0, 1, ... until a model registers every image soundly, at
+    most ``trials`` times; the run whose largest model registers most images soundly (then has most points) is
+    kept. An image counts as soundly registered unless :func:`~.summary.suspect_images` names it (a camera whose
+    bundle adjustment diverged, or no 3-D points).
 
     COLMAP's incremental mapper commits to its first initial pair that passes its checks; on wide-baseline
     photo collections a poor one leaves a two-image model that nothing else registers to, while another run
@@ -148,8 +150,10 @@ def map_with_trials(database_path: Path, image_dir: Path, models_path: Path, map
     best, best_key, best_seed = {}, (-1, -1), 0
     for seed in range(trials):
         models = run_mapper(database_path, image_dir, models_path, mapper, _seeded(mapper, options, seed), verbose)
-        key = max(((r.num_reg_images(), r.num_points3D()) for r in models.values()), default=(0, 0))
-        logger.info("Mapper seed %d: largest model %d / %d images, %d points.", seed, key[0], num_images, key[1])
+        key = max(((r.num_reg_images() - len(suspect_images(r)), r.num_points3D()) for r in models.values()),
+                  default=(0, 0))
+        logger.info("Mapper seed %d: largest model %d / %d images soundly registered, %d points.", seed, key[0],
+                    num_images, key[1])
         if key > best_key:
             best, best_key, best_seed = models, key, seed
         if key[0] >= num_images:
@@ -262,6 +266,10 @@ def main(sfm_dir: Path, image_dir: Path, pairs: Path, features: Path, matches: P
         logger.info("Registered %d/%d images, %d points, mean track length %.2f, mean reprojection error %.3f px.",
                     stats["num_reg_images"], len(image_ids), stats["num_points3D"], stats["mean_track_length"],
                     stats["mean_reprojection_error"])
+        if stats["suspect_images"]:
+            logger.warning("%d of the registered images have implausible intrinsics (COLMAP's limits) or no 3-D "
+                           "points; their poses are not to be trusted: %s", len(stats["suspect_images"]),
+                           ", ".join(stats["suspect_images"]))
     return reconstruction
 
 

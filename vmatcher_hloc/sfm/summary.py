@@ -8,6 +8,27 @@ from typing import Any, Optional
 import pycolmap
 
 
+#: COLMAP's own limits for plausible intrinsics (``IncrementalPipelineOptions`` defaults): focal length within
+#: these ratios of the image size, every extra (distortion) parameter at most this in magnitude
+MIN_FOCAL_LENGTH_RATIO, MAX_FOCAL_LENGTH_RATIO, MAX_EXTRA_PARAM = 0.1, 10.0, 1.0
+
+
+def suspect_images(reconstruction: "pycolmap.Reconstruction") -> list[str]:
+    """Names of the registered images whose registration is not to be trusted: their camera's intrinsics are
+    implausible by COLMAP's own limits, or they observe no 3-D point. The incremental mapper can end with such
+    images when bundle adjustment of per-image cameras diverges (a 40 px focal length, say); they still count
+    as registered in ``num_reg_images``."""
+    suspect = []
+    for image in reconstruction.images.values():
+        if not image.has_pose:
+            continue
+        camera = reconstruction.cameras[image.camera_id]
+        if image.num_points3D == 0 or camera.has_bogus_params(MIN_FOCAL_LENGTH_RATIO, MAX_FOCAL_LENGTH_RATIO,
+                                                              MAX_EXTRA_PARAM):
+            suspect.append(image.name)
+    return sorted(suspect)
+
+
 def _finite(value: float) -> Optional[float]:
     value = float(value)
     return value if math.isfinite(value) else None
@@ -35,9 +56,10 @@ def summarize(reconstruction: "pycolmap.Reconstruction", num_input_images: Optio
     }
     registered = {image.name for image in rec.images.values() if image.has_pose}
     out["registered_images"] = sorted(registered)
+    out["suspect_images"] = suspect_images(rec)
     out["cameras"] = {int(cid): {"model": cam.model.name, "width": int(cam.width), "height": int(cam.height),
                                  "params": [float(p) for p in cam.params]} for cid, cam in rec.cameras.items()}
     return out
 
 
-__all__ = ["summarize"]
+__all__ = ["summarize", "suspect_images"]
