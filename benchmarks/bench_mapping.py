@@ -8,7 +8,7 @@ and for VMatcher (exhaustive pairs, dense matching at ``--resize-max``, the same
         --variant T --weights shipped --resize-max 1024 --outputs outputs/bench_mapping
 
 COLMAP's incremental mapper is not repeatable with several threads: on the same matches the point count of
-sacre_coeur varies by a factor of two between runs. ``--repeats N`` reruns the mapping stage N times on the
+sacre_coeur has differed several-fold between runs. ``--repeats N`` reruns the mapping stage N times on the
 same matches (VMatcher's dense matching and SIFT's features and matches are computed once) and prints every
 run and the median, so two weights files are compared on medians, not on one draw. "suspect" counts the
 registered images whose intrinsics are implausible by COLMAP's own limits or that observe no 3-D point.

@@ -501,8 +501,8 @@ def _add_map_parsers(subparsers: Any) -> None:
             p.add_argument("--mapper", default="incremental", choices=["incremental", "global", "hierarchical"])
             p.add_argument("--mapper-trials", type=int, default=None, metavar="N",
                            help="incremental mapper: rerun with other seeds (at most N runs in all) while the "
-                                "largest model misses images; 1 = one run, as hloc (default: "
-                                "sfm.reconstruction.DEFAULT_MAPPER_TRIALS, 4)")
+                                "largest model misses images or has suspect ones (diverged cameras); 1 = one run, "
+                                "as hloc (default: sfm.reconstruction.DEFAULT_MAPPER_TRIALS, 4)")
             p.add_argument("--camera-mode", default="auto", choices=["auto", "single", "per_image", "per_folder"])
             p.add_argument("--camera-model", default=None, help="COLMAP camera model, e.g. SIMPLE_RADIAL, PINHOLE")
             p.add_argument("--camera-params", default=None, help="its parameters, e.g. '500,320,240'")

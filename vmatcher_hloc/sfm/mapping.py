@@ -118,7 +118,8 @@ def map_images(image_dir: str | Path, outputs: str | Path, pairs: str | Path | N
     override it. Intrinsics: EXIF focal length when present, else COLMAP's guess, or ``camera_model`` +
     ``camera_params`` (e.g. ``"PINHOLE"``, ``"500,500,320,240"``). ``summary["model"]`` is None when no model
     came out (images that do not overlap). ``mapper_trials``: incremental-mapper reruns with other seeds while
-    the largest model misses images (1 = hloc's single run; :func:`~.reconstruction.map_with_trials`).
+    the largest model misses images or has suspect ones (1 = hloc's single run;
+    :func:`~.reconstruction.map_with_trials`).
     ``executor``: where the dense pass runs (``matching.main``'s; e.g. a ``RayExecutor``).
     """
     image_dir, outputs = Path(image_dir), Path(outputs)
