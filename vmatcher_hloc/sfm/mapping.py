@@ -21,7 +21,7 @@ from ..matching import main as match_dense
 from ..matching.executors import Executor
 from ..registry import DEFAULT_WEIGHTS
 from .reconstruction import DEFAULT_MAPPER_TRIALS, main as reconstruct
-from .summary import summarize
+from .summary import MAX_EXTRA_PARAM, MAX_FOCAL_LENGTH_RATIO, MIN_FOCAL_LENGTH_RATIO, summarize
 
 logger = logging.getLogger(__name__)
 
@@ -196,8 +196,9 @@ def format_summary(summary: dict[str, Any]) -> str:
     if summary.get("suspect_images"):
         suspect = summary["suspect_images"]
         lines.insert(1, f"warning: {len(suspect)} of the registered images have implausible intrinsics (focal "
-                        f"length outside 0.1-10x the image size or distortion beyond 1) or no 3-D points, so "
-                        f"their poses are not to be trusted: {', '.join(suspect)}")
+                        f"length outside {MIN_FOCAL_LENGTH_RATIO:g}-{MAX_FOCAL_LENGTH_RATIO:g}x the image size or "
+                        f"distortion beyond {MAX_EXTRA_PARAM:g}) or no 3-D points, so their poses are not to be "
+                        f"trusted: {', '.join(suspect)}")
     if "picture" in summary:
         lines.append(f"picture: {summary['picture']}  interactive: {summary['html']}")
     return "\n".join(lines)
