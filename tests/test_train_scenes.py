@@ -7,7 +7,7 @@ import torch
 from torch.utils.data import default_collate
 
 from vmatcher_hloc.synthetic import make_scene
-from vmatcher_hloc.train.datasets import MegaDepthDataset
+from vmatcher_hloc.train.datasets import MegaDepthDataset, rotate_view1
 from vmatcher_hloc.train.scenes import (Frame, covisibility, interpolate_sparse, resize_frame, sfm_frames,
                                         splat_sparse, synthetic_frames, write_scene)
 from vmatcher_hloc.train.supervision import cell_points, coarse_supervision
@@ -37,6 +37,46 @@ def test_synthetic_scene_ground_truth_matches_the_generator(scene, tmp_path):
     j_gt = cell_points(spv["spv_j_ids"], w).numpy()[ok] / 8
     assert ok.mean() > 0.95
     assert (np.abs(j_expected - j_gt).max(axis=1) == 0).mean() > 0.97
+
+
+@pytest.mark.parametrize("angle", [35.0, -60.0])
+def test_turned_second_view_keeps_the_ground_truth_exact(scene, tmp_path, angle):
+    """Turning view 1 about its optical axis (resized and zero-padded images, scale != 1): the coarse ground
+    truth lands where the generator's projection, turned by K R_z K^-1, puts the same points; the image content
+    turns with it."""
+    npz = write_scene(synthetic_frames(scene), tmp_path, "syn", min_overlap=0.0)
+    ds = MegaDepthDataset(tmp_path, npz, img_resize=160, depth_pad=192, img_padding=True)
+    s = ds[0]
+    r = rotate_view1(s, angle)
+    assert torch.equal(r["image0"], s["image0"]) and torch.equal(r["mask1"], s["mask1"])
+    batch = default_collate([r])
+    side = s["image0"].shape[-1] // 8
+    spv = coarse_supervision(batch, (side, side), (side, side))
+    assert len(spv["spv_i_ids"]) > 50
+    (i0, i1), _, _ = ds.pairs[0]
+    scale0, scale1 = s["scale0"].numpy(), s["scale1"].numpy()
+    pts0 = cell_points(spv["spv_i_ids"], side).numpy() * scale0  # original integer-centre pixels
+    world, ok = scene.lift(i0, pts0 + 0.5)
+    uv1, _ = scene.project(i1, world[ok])
+    t = np.radians(angle)
+    Rz = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]])
+    K = s["K1"].double().numpy()
+    turned = (K @ Rz @ np.linalg.inv(K) @ np.c_[uv1 - 0.5, np.ones(len(uv1))].T).T
+    j_expected = np.round(turned[:, :2] / turned[:, 2:] / scale1 / 8)
+    j_gt = cell_points(spv["spv_j_ids"], side).numpy()[ok] / 8
+    assert ok.mean() > 0.95
+    assert (np.abs(j_expected - j_gt).max(axis=1) == 0).mean() > 0.95
+    # content: the turned image at a turned point shows what the original showed there
+    S = np.diag([*scale1, 1.0])  # resized -> original pixels
+    H = np.linalg.inv(S) @ K @ Rz @ np.linalg.inv(K) @ S
+    img0, img1 = s["image1"][0].numpy(), r["image1"][0].numpy()
+    ys, xs = np.mgrid[20:100:7, 20:140:7]
+    q = H @ np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
+    u, v = np.round(q[0] / q[2]).astype(int), np.round(q[1] / q[2]).astype(int)
+    inside = (u >= 0) & (v >= 0) & (u < 160) & (v < 120)
+    diff = np.abs(img1[v[inside], u[inside]] - img0[ys.ravel()[inside], xs.ravel()[inside]])
+    assert inside.sum() > 50 and np.median(diff) < 0.05
+    assert r["image1"][0, 130:].abs().max() == 0  # the zero padding stays black
 
 
 def test_covisibility_and_pairs(scene, tmp_path):
@@ -85,6 +125,15 @@ def test_trainer_mixed_kind_draws_both_sources(scene, tmp_path):
     assert t.step == 4
     with pytest.raises(TrainConfigError, match="homography_fraction"):
         Trainer(load_config(None, overrides + ["data.homography_fraction=1.0"]))
+    # data.megadepth.max_angle turns the depth pairs' second view: same pair, a rotation about the z axis added
+    turned = Trainer(load_config(None, [o.replace("depth_pad: 192", "depth_pad: 192, max_angle: 40")
+                                        for o in overrides]))
+    plain_set, turned_set = t.train_sets[0][0], turned.train_sets[0][0]
+    a, b = plain_set[3], turned_set[3]
+    assert a["pair_names"] == b["pair_names"] and plain_set.max_angle == 0
+    R = b["T_0to1"][:3, :3].double() @ a["T_0to1"][:3, :3].double().T
+    angle = np.degrees(np.arctan2(R[1, 0], R[0, 0]))
+    assert 0 < abs(angle) <= 40 and float(R[2, 2]) == pytest.approx(1.0, abs=1e-5)
 
 
 def test_interpolate_sparse_is_exact_on_a_plane_and_leaves_long_triangles_empty():

@@ -4,7 +4,8 @@
 perspective and translation, so the pair is related by a known homography ``H_0to1``; pixels that fall
 outside the photo are black and marked invalid (``valid0``/``valid1``). Photometric changes are drawn
 independently per view. ``MegaDepthDataset`` reads the scene-info ``.npz`` + depth ``.h5`` + images
-layout of the reference (ELoFTR / VMatcher) and returns depth, intrinsics and relative poses.
+layout of the reference (ELoFTR / VMatcher) and returns depth, intrinsics and relative poses;
+``rotate_view1`` turns its second view about the optical axis (an exact re-rendering for a pinhole camera).
 """
 
 from __future__ import annotations
@@ -325,3 +326,47 @@ class MegaDepthDataset(Dataset):
                               mode="nearest", recompute_scale_factor=False)[0].bool()
             data["mask0"], data["mask1"] = m[0], m[1]
         return data
+
+
+def rotate_view1(sample: dict, angle_deg: float) -> dict:
+    """A depth pair whose second camera is turned by ``angle_deg`` about its optical axis.
+
+    For a pinhole camera this is exact: the new image is the old one warped by ``K R_z K^-1`` (depth, the
+    camera-frame z, is unchanged), and ``T_0to1`` gains ``R_z`` on the left. Image pixels warped from or into
+    the zero padding become black; depth there becomes 0 (no supervision). ``K1``, the mask and the scale stay.
+    """
+    out = dict(sample)
+    theta = math.radians(angle_deg)
+    c, s = math.cos(theta), math.sin(theta)
+    Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float64)
+    K = sample["K1"].double().numpy()
+    H_orig = K @ Rz @ np.linalg.inv(K)  # original pixels of view 1 -> original pixels of the turned view
+    sx, sy = (float(v) for v in sample["scale1"])
+    S = np.diag([sx, sy, 1.0])  # resized pixels -> original pixels
+    H_img = np.linalg.inv(S) @ H_orig @ S
+
+    image = sample["image1"][0].numpy()
+    size = image.shape[::-1]
+    valid = np.zeros(image.shape, np.float32)
+    if sample.get("mask1") is not None:  # the unpadded region at full resolution (the mask is at 1/8)
+        rows = int(sample["mask1"].any(1).sum()) * image.shape[0] // sample["mask1"].shape[0]
+        cols = int(sample["mask1"].any(0).sum()) * image.shape[1] // sample["mask1"].shape[1]
+        valid[:rows, :cols] = 1
+    else:
+        valid[:] = 1
+    warped = cv2.warpPerspective(image * valid, H_img, size, flags=cv2.INTER_LINEAR)
+    out["image1"] = torch.from_numpy(warped * valid)[None]
+
+    depth = sample["depth1"].numpy()
+    h_orig, w_orig = int(round(valid.sum(0).max() * sy)), int(round(valid.sum(1).max() * sx))
+    depth_valid = np.zeros(depth.shape, np.float32)
+    depth_valid[:h_orig, :w_orig] = 1
+    warped_depth = cv2.warpPerspective(depth * depth_valid, H_orig, depth.shape[::-1], flags=cv2.INTER_NEAREST)
+    out["depth1"] = torch.from_numpy(warped_depth * depth_valid)
+
+    T = np.eye(4)
+    T[:3, :3] = Rz
+    T_0to1 = T @ sample["T_0to1"].double().numpy()
+    out["T_0to1"] = torch.tensor(T_0to1, dtype=torch.float32)
+    out["T_1to0"] = torch.tensor(np.linalg.inv(T_0to1), dtype=torch.float32)
+    return out

@@ -34,7 +34,7 @@ from torch.utils.data import default_collate
 from ..config import get_config
 from ..errors import VMatcherError
 from ..precision import resolve_precision
-from .datasets import HomographyConfig, HomographyDataset, load_sources
+from .datasets import HomographyConfig, HomographyDataset, load_sources, rotate_view1
 from .evaluation import corner_error, estimate_homography, pose_auc
 from .forward import convs_in_fp32, training_forward
 from .losses import LossConfig, total_loss
@@ -64,7 +64,8 @@ class DataConfig:
     val_seed: int = 12345
     epoch_length: int = 100000
     # kind 'megadepth': {root: DIR, npz: [scene.npz or a folder of them], min_overlap_score, img_resize,
-    # depth_pad, symmetric (also serve each pair swapped)}; validation still uses homographies of the held-out
+    # depth_pad, symmetric (also serve each pair swapped), max_angle (turn the second view up to this many
+    # degrees about its optical axis; 0 = off)}; validation still uses homographies of the held-out
     # ``sources`` (if any)
     megadepth: dict[str, Any] = field(default_factory=dict)
     # kind 'mixed': depth pairs of ``megadepth`` plus homography pairs of the training ``sources``; this share
@@ -80,10 +81,13 @@ def use_photo_folders(data: DataConfig, folders: Sequence[str | os.PathLike]) ->
 
 
 class RandomPairs(torch.utils.data.Dataset):
-    """Sample ``i`` of an epoch = a seeded random pair of ``base`` (with replacement), for resumable runs."""
+    """Sample ``i`` of an epoch = a seeded random pair of ``base`` (with replacement), for resumable runs;
+    with ``max_angle`` > 0 its second view is turned by a uniform angle in [-max_angle, max_angle] degrees
+    about the optical axis (depth pairs only)."""
 
-    def __init__(self, base: torch.utils.data.Dataset, length: int, seed: int):
+    def __init__(self, base: torch.utils.data.Dataset, length: int, seed: int, max_angle: float = 0.0):
         self.base, self.length, self.seed, self.epoch = base, length, seed, 0
+        self.max_angle = max_angle
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -92,7 +96,11 @@ class RandomPairs(torch.utils.data.Dataset):
         return self.length
 
     def __getitem__(self, idx: int) -> dict:
-        return self.base[int(np.random.default_rng([self.seed, self.epoch, idx]).integers(len(self.base)))]
+        rng = np.random.default_rng([self.seed, self.epoch, idx])
+        sample = self.base[int(rng.integers(len(self.base)))]
+        if self.max_angle > 0:
+            sample = rotate_view1(sample, rng.uniform(-self.max_angle, self.max_angle))
+        return sample
 
 
 def megadepth_dataset(md: dict[str, Any], base: Path) -> torch.utils.data.ConcatDataset:
@@ -314,7 +322,7 @@ class Trainer:
         if cfg.data.kind in ("megadepth", "mixed"):
             depth_share = 1.0 - cfg.data.homography_fraction if cfg.data.kind == "mixed" else 1.0
             self.train_sets.append((RandomPairs(megadepth_dataset(cfg.data.megadepth, base), cfg.data.epoch_length,
-                                                cfg.seed), depth_share))
+                                                cfg.seed, cfg.data.megadepth.get("max_angle", 0.0)), depth_share))
         if cfg.data.kind in ("homography", "mixed"):
             if not train_src:
                 raise TrainConfigError(f"no training images in {cfg.data.sources} (after holdout {cfg.data.holdout})")
