@@ -102,6 +102,8 @@ def main() -> None:
     parser.add_argument("--skip-sift", action="store_true")
     parser.add_argument("--repeats", type=int, default=1,
                         help="mapping runs per method on the same matches (the mapper varies run to run)")
+    parser.add_argument("--no-camera-repair", action="store_true",
+                        help="map as hloc does, keeping cameras whose bundle adjustment diverged")
     args = parser.parse_args()
     if args.repeats < 1:
         parser.error("--repeats must be at least 1")
@@ -116,11 +118,12 @@ def main() -> None:
             methods["pycolmap SIFT"] = results[key]["sift"] = sift_pipeline(scene, names, out / "sift", args.repeats)
             rows.extend(row("pycolmap SIFT", key, r) for r in methods["pycolmap SIFT"])
             print("\n".join(rows[-args.repeats:]), flush=True)
-        name = f"VMatcher-{args.variant} ({args.weights})"
+        name = f"VMatcher-{args.variant} ({args.weights}{', no camera repair' if args.no_camera_repair else ''})"
         methods[name] = results[key]["vmatcher"] = []
         for _ in range(args.repeats):  # reruns reuse the dense matches in the HDF5 files
             methods[name].append(map_images(scene, out / "vmatcher", conf=args.conf, variant=args.variant,
-                                            weights=args.weights, resize_max=args.resize_max))
+                                            weights=args.weights, resize_max=args.resize_max,
+                                            repair_cameras=not args.no_camera_repair))
             rows.append(row(name, key, methods[name][-1]))
             print(rows[-1], flush=True)
         if args.repeats > 1:

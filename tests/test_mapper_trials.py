@@ -40,7 +40,7 @@ def database(tmp_path):
 def fake_runs(monkeypatch, results):
     seeds = []
 
-    def run_mapper(database_path, image_dir, models_path, mapper, options, verbose):
+    def run_mapper(database_path, image_dir, models_path, mapper, options, verbose, repair_cameras=True):
         seeds.append(None if options is None or isinstance(options, dict) else options.random_seed)
         models = results[len(seeds) - 1]
         Path(models_path).mkdir(parents=True, exist_ok=True)

@@ -264,6 +264,90 @@ def test_no_model_returns_none_with_a_log_line(scene, tmp_path, caplog):
     assert not (sfm_dir / "images.bin").exists()
 
 
+def _diverge(rec: pycolmap.Reconstruction, image_id: int) -> None:
+    """What a diverged bundle adjustment leaves: an absurd focal length and a pose a few degrees off."""
+    from scipy.spatial.transform import Rotation
+
+    image = rec.images[image_id]
+    camera = rec.cameras[image.camera_id]
+    camera.params = [30.0, *camera.params[1:3], 0.0]
+    pose = image.cam_from_world()
+    rot = Rotation.from_rotvec([0.05, 0.02, 0.0]).as_matrix() @ pose.rotation.matrix()
+    image.frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rot), pose.translation + [0.3, 0, 0])
+
+
+def test_repair_registers_a_diverged_image_again(scene, tmp_path):
+    from vmatcher_hloc.sfm.repair import repair_diverged_cameras
+
+    rec = reconstruction.main(tmp_path / "sfm", scene.images, scene.pairs, scene.features, scene.matches,
+                              camera_mode="per_image", mapper_trials=1)
+    database_path = tmp_path / "sfm" / "database.db"
+    assert rec is not None and rec.num_reg_images() == N_CAMS and summary.suspect_images(rec) == []
+    assert repair_diverged_cameras(rec, database_path) == (rec, [], [])  # nothing unsound: untouched
+    _diverge(rec, 3)
+    name = rec.images[3].name
+    assert summary.suspect_images(rec) == [name]
+    assert alignment.align_and_compare(rec, scene.gt)["max_rotation_error_deg"] > 1.0
+    points = rec.num_points3D()
+    fixed, repaired, dropped = repair_diverged_cameras(rec, database_path)
+    assert repaired == [name] and dropped == [] and summary.suspect_images(fixed) == []
+    assert summary.suspect_images(rec) == [name]  # the input model is left as it was
+    assert fixed.num_reg_images() == N_CAMS
+    assert fixed.cameras[fixed.images[3].camera_id].focal_length == pytest.approx(FOCAL, rel=0.01)
+    res = alignment.align_and_compare(fixed, scene.gt)
+    assert res["max_rotation_error_deg"] < 0.1 and res["max_relative_centre_error"] < 0.01
+    assert fixed.num_points3D() >= 0.98 * points and fixed.compute_mean_reprojection_error() < 1.0
+    assert fixed.images[3].num_points3D > 0.8 * N_POINTS
+
+
+def test_repair_drops_an_image_that_does_not_register_again(scene, tmp_path):
+    """An image whose matches are all gone from the database cannot be registered again: it leaves the model
+    (with a warning) instead of staying registered with a diverged camera."""
+    from vmatcher_hloc.sfm.repair import repair_diverged_cameras
+
+    rec = reconstruction.main(tmp_path / "sfm", scene.images, scene.pairs, scene.features, scene.matches,
+                              camera_mode="per_image", mapper_trials=1)
+    database_path = tmp_path / "sfm" / "database.db"
+    _diverge(rec, 3)
+    with pycolmap.Database.open(database_path) as db:
+        for other in rec.images:
+            if other != 3 and db.exists_matches(3, other):
+                db.delete_matches(3, other)
+                db.delete_two_view_geometry(3, other)
+    fixed, repaired, dropped = repair_diverged_cameras(rec, database_path)
+    assert repaired == [] and dropped == [rec.images[3].name]
+    assert fixed.num_reg_images() == N_CAMS - 1 and not (fixed.exists_image(3) and fixed.images[3].has_pose)
+    assert summary.suspect_images(fixed) == []
+    res = alignment.align_and_compare(fixed, scene.gt)
+    assert res["max_rotation_error_deg"] < 0.1
+
+
+@pytest.mark.parametrize("repair", [True, False])
+def test_reconstruction_repairs_diverged_cameras_unless_told_not_to(scene, tmp_path, monkeypatch, caplog, repair):
+    real = reconstruction.incremental_mapping
+
+    def diverging_mapping(database_path, image_dir, models_path, options):
+        models = real(database_path, image_dir, models_path, options)
+        _diverge(models[0], 3)
+        models[0].write(Path(models_path) / "0")
+        return models
+
+    monkeypatch.setattr(reconstruction, "incremental_mapping", diverging_mapping)
+    sfm_dir = tmp_path / "sfm"
+    with caplog.at_level(logging.INFO, logger="vmatcher_hloc.sfm"):
+        rec = reconstruction.main(sfm_dir, scene.images, scene.pairs, scene.features, scene.matches,
+                                  camera_mode="per_image", mapper_trials=1, repair_cameras=repair)
+    on_disk = pycolmap.Reconstruction(sfm_dir)
+    focal = on_disk.cameras[on_disk.images[3].camera_id].focal_length
+    if repair:
+        assert focal == pytest.approx(FOCAL, rel=0.01) and summary.suspect_images(rec) == []
+        assert alignment.align_and_compare(on_disk, scene.gt)["max_rotation_error_deg"] < 0.1
+        assert "Registered again, with their cameras reset to the prior: " + on_disk.images[3].name in caplog.text
+    else:
+        assert focal == 30.0 and summary.suspect_images(on_disk) == [on_disk.images[3].name]
+        assert "not to be trusted" in caplog.text
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # triangulation from known poses
 

@@ -201,7 +201,8 @@ def cmd_map(args: argparse.Namespace) -> int:
                          weights=args.weights, mapper=args.mapper, camera_mode=args.camera_mode,
                          camera_model=args.camera_model, camera_params=args.camera_params, max_kps=args.max_kps,
                          resize_max=args.resize_max, descriptors=args.descriptors, viz=args.viz,
-                         rotations=args.rotations, executor=executor, **trials)
+                         rotations=args.rotations, repair_cameras=not args.no_camera_repair, executor=executor,
+                         **trials)
     print(format_summary(summary))
     return 0 if summary["model"] is not None else 1
 
@@ -503,6 +504,9 @@ def _add_map_parsers(subparsers: Any) -> None:
                            help="incremental mapper: rerun with other seeds (at most N runs in all) while the "
                                 "largest model misses images or has suspect ones (diverged cameras); 1 = one run, "
                                 "as hloc (default: sfm.reconstruction.DEFAULT_MAPPER_TRIALS, 4)")
+            p.add_argument("--no-camera-repair", action="store_true",
+                           help="keep cameras whose bundle adjustment diverged as COLMAP left them, as hloc "
+                                "(default: register their images again from the prior camera)")
             p.add_argument("--camera-mode", default="auto", choices=["auto", "single", "per_image", "per_folder"])
             p.add_argument("--camera-model", default=None, help="COLMAP camera model, e.g. SIMPLE_RADIAL, PINHOLE")
             p.add_argument("--camera-params", default=None, help="its parameters, e.g. '500,320,240'")

@@ -107,7 +107,7 @@ def map_images(image_dir: str | Path, outputs: str | Path, pairs: str | Path | N
                camera_params: str | None = None, max_kps: int | None = 8192, resize_max: int | None = None,
                descriptors: str | Path | None = None, viz: bool = False,
                mapper_options: dict[str, Any] | None = None, mapper_trials: int = DEFAULT_MAPPER_TRIALS,
-               rotations: Sequence[int] | None = None,
+               rotations: Sequence[int] | None = None, repair_cameras: bool = True,
                executor: Executor | str | None = None) -> dict[str, Any]:
     """Map the images below ``image_dir``; returns the summary (also written to ``outputs/sfm/summary.json``).
 
@@ -119,7 +119,8 @@ def map_images(image_dir: str | Path, outputs: str | Path, pairs: str | Path | N
     ``camera_params`` (e.g. ``"PINHOLE"``, ``"500,500,320,240"``). ``summary["model"]`` is None when no model
     came out (images that do not overlap). ``mapper_trials``: incremental-mapper reruns with other seeds while
     the largest model misses images or has suspect ones (1 = hloc's single run;
-    :func:`~.reconstruction.map_with_trials`).
+    :func:`~.reconstruction.map_with_trials`). ``repair_cameras``: register images whose camera diverged in
+    bundle adjustment again from their prior camera (:func:`~.repair.repair_diverged_cameras`; False = as hloc).
     ``executor``: where the dense pass runs (``matching.main``'s; e.g. a ``RayExecutor``).
     """
     image_dir, outputs = Path(image_dir), Path(outputs)
@@ -156,7 +157,7 @@ def map_images(image_dir: str | Path, outputs: str | Path, pairs: str | Path | N
     timings: dict[str, float] = {}
     rec = reconstruct(sfm_dir, image_dir, pairs_path, features, matches, camera_mode=camera_mode,
                       image_list=names, image_options=image_options or None, mapper_options=mapper_options,
-                      mapper=mapper, timings=timings, mapper_trials=mapper_trials)
+                      mapper=mapper, timings=timings, mapper_trials=mapper_trials, repair_cameras=repair_cameras)
     stages.update(timings)
 
     summary: dict[str, Any] = {

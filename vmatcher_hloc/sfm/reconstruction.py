@@ -30,6 +30,7 @@ from .database import (OptionsError, OutputCapture, check_pairs, create_empty_db
                        estimation_and_geometric_verification, get_image_ids, import_features, import_images,
                        import_matches, make_options, parse_option_args, to_camera_mode, 
                        write_colmap_pairs)
+from .repair import repair_diverged_cameras
 from .summary import summarize, suspect_images
 
 logger = logging.getLogger(__name__)
@@ -102,8 +103,10 @@ def incremental_mapping(database_path: Path, image_dir: Path, sfm_path: Path,
 
 def run_mapper(database_path: Path, image_dir: Path, models_path: Path, mapper: str = "incremental",
                options: Union[None, Mapping[str, Any], Any] = None,
-               verbose: bool = False) -> dict[int, "pycolmap.Reconstruction"]:
-    """Run one of COLMAP's mappers on a verified database; returns ``{index: Reconstruction}`` (maybe empty)."""
+               verbose: bool = False, repair_cameras: bool = True) -> dict[int, "pycolmap.Reconstruction"]:
+    """Run one of COLMAP's mappers on a verified database; returns ``{index: Reconstruction}`` (maybe empty).
+    ``repair_cameras``: register images whose camera diverged in bundle adjustment again, from their prior
+    camera (:func:`~.repair.repair_diverged_cameras`; the repaired models replace COLMAP's in ``models_path``)."""
     opts = mapper_options_for(mapper, options)
     models_path = Path(models_path)
     models_path.mkdir(parents=True, exist_ok=True)
@@ -116,7 +119,16 @@ def run_mapper(database_path: Path, image_dir: Path, models_path: Path, mapper: 
             models = incremental_mapping(database_path, image_dir, models_path, opts)
         else:
             models = getattr(pycolmap, MAPPERS[mapper][0])(database_path, image_dir, models_path, options=opts)
-    return dict(models)
+    models = dict(models)
+    if repair_cameras:
+        for index, model in models.items():
+            repaired, again, dropped = repair_diverged_cameras(model, database_path)
+            if again or dropped:
+                models[index] = repaired
+                shutil.rmtree(models_path / str(index), ignore_errors=True)
+                (models_path / str(index)).mkdir(parents=True)
+                repaired.write(models_path / str(index))
+    return models
 
 
 def _seeded(mapper: str, options: Any, seed: int) -> Any:
@@ -129,7 +141,8 @@ def _seeded(mapper: str, options: Any, seed: int) -> Any:
 
 def map_with_trials(database_path: Path, image_dir: Path, models_path: Path, mapper: str = "incremental",
                     options: Union[None, Mapping[str, Any], Any] = None, verbose: bool = False,
-                    trials: int = DEFAULT_MAPPER_TRIALS) -> dict[int, "pycolmap.Reconstruction"]:
+                    trials: int = DEFAULT_MAPPER_TRIALS,
+                    repair_cameras: bool = True) -> dict[int, "pycolmap.Reconstruction"]:
     """The incremental mapper run with random seeds 0, 1, ... until a model registers every image soundly, at
     most ``trials`` times; the run whose largest model registers most images soundly (then has most points) is
     kept. An image counts as soundly registered unless :func:`~.summary.suspect_images` names it (a camera whose
@@ -140,16 +153,18 @@ def map_with_trials(database_path: Path, image_dir: Path, models_path: Path, map
     starts from a pair that registers everything. The seeds make single-threaded runs repeatable; with several
     threads COLMAP's runs still vary, so the retries make a complete model likely, not certain. Other mappers,
     and options that set ``random_seed`` themselves (a dict key, or a pipeline options object's field), run once.
+    Each run's models are repaired (``repair_cameras``, see :func:`run_mapper`) before they are ranked.
     """
     user_seed = ("random_seed" in options if isinstance(options, Mapping)
                  else options is not None and getattr(options, "random_seed", -1) != -1)  # -1: COLMAP's "unset"
     if mapper != "incremental" or trials <= 1 or user_seed:
-        return run_mapper(database_path, image_dir, models_path, mapper, options, verbose)
+        return run_mapper(database_path, image_dir, models_path, mapper, options, verbose, repair_cameras)
     with pycolmap.Database.open(database_path) as db:
         num_images = db.num_images()
     best, best_key, best_seed = {}, (-1, -1), 0
     for seed in range(trials):
-        models = run_mapper(database_path, image_dir, models_path, mapper, _seeded(mapper, options, seed), verbose)
+        models = run_mapper(database_path, image_dir, models_path, mapper, _seeded(mapper, options, seed), verbose,
+                            repair_cameras)
         key = max(((r.num_reg_images() - len(suspect_images(r)), r.num_points3D()) for r in models.values()),
                   default=(0, 0))
         logger.info("Mapper seed %d: largest model %d / %d images soundly registered, %d points.", seed, key[0],
@@ -175,7 +190,8 @@ def _rewrite_models(models_path: Path, models: Mapping[int, "pycolmap.Reconstruc
 def run_reconstruction(sfm_dir: Path, database_path: Path, image_dir: Path, verbose: bool = False,
                        options: Union[None, Mapping[str, Any], Any] = None,
                        mapper: str = "incremental",
-                       mapper_trials: int = DEFAULT_MAPPER_TRIALS) -> Optional["pycolmap.Reconstruction"]:
+                       mapper_trials: int = DEFAULT_MAPPER_TRIALS,
+                       repair_cameras: bool = True) -> Optional["pycolmap.Reconstruction"]:
     """Map (:func:`map_with_trials`), then move the largest model to ``sfm_dir`` (hloc); None, with an error
     log, when no model came out."""
     sfm_dir = Path(sfm_dir)
@@ -185,7 +201,8 @@ def run_reconstruction(sfm_dir: Path, database_path: Path, image_dir: Path, verb
         logger.warning("Removing the model files of an earlier run from %s.", sfm_dir)
         for path in stale:
             path.unlink()
-    reconstructions = map_with_trials(database_path, image_dir, models_path, mapper, options, verbose, mapper_trials)
+    reconstructions = map_with_trials(database_path, image_dir, models_path, mapper, options, verbose, mapper_trials,
+                                      repair_cameras)
     if len(reconstructions) == 0:
         logger.error("Could not reconstruct any model!")
         return None
@@ -215,14 +232,17 @@ def main(sfm_dir: Path, image_dir: Path, pairs: Path, features: Path, matches: P
          image_list: Optional[Sequence[str]] = None, image_options: Optional[Mapping[str, Any]] = None,
          mapper_options: Optional[Mapping[str, Any]] = None,
          mapper: str = "incremental", timings: Optional[dict[str, float]] = None,
-         mapper_trials: int = DEFAULT_MAPPER_TRIALS) -> Optional["pycolmap.Reconstruction"]:
+         mapper_trials: int = DEFAULT_MAPPER_TRIALS,
+         repair_cameras: bool = True) -> Optional["pycolmap.Reconstruction"]:
     """hloc's ``reconstruction.main``: database, import, verification, mapping; returns the largest model or None.
 
     ``image_options`` go to ``pycolmap.ImageReaderOptions`` (``camera_model``, ``camera_params``, ...),
     ``mapper_options`` to the options class of ``mapper`` (see :data:`MAPPERS`). ``timings``, when given,
     receives the seconds of each step (``database``, ``verification``, ``mapping``). ``mapper_trials``: how
     many seeded runs of the incremental mapper may be tried until one registers every image
-    (:func:`map_with_trials`; 1 = a single run, as hloc).
+    (:func:`map_with_trials`; 1 = a single run, as hloc). ``repair_cameras``: register images whose camera
+    diverged in bundle adjustment again from their prior camera (:func:`~.repair.repair_diverged_cameras`;
+    False = as hloc).
     """
     timings = {} if timings is None else timings
     clock = time.perf_counter()
@@ -257,7 +277,8 @@ def main(sfm_dir: Path, image_dir: Path, pairs: Path, features: Path, matches: P
             colmap_pairs.unlink()
     timings["verification"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    reconstruction = run_reconstruction(sfm_dir, database, image_dir, verbose, mapper_options, mapper, mapper_trials)
+    reconstruction = run_reconstruction(sfm_dir, database, image_dir, verbose, mapper_options, mapper, mapper_trials,
+                                        repair_cameras)
     timings["mapping"] = time.perf_counter() - clock
     if reconstruction is not None:
         logger.info("Reconstruction statistics:\n%s\n\tnum_input_images = %d", reconstruction.summary(),
