@@ -710,3 +710,98 @@ def test_winograd_path_keeps_the_matches(monkeypatch) -> None:
     for key in ("b_ids", "i_ids", "j_ids"):
         assert torch.equal(out["winograd"][key], out["direct"][key]), key
     torch.testing.assert_close(out["winograd"]["mkpts1_f"], out["direct"]["mkpts1_f"], rtol=0, atol=1e-3)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# kept scratch buffers and the fused 1x1 conv + up2
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="the fine kernels need numba")
+@pytest.mark.parametrize("batch", [1, 2])
+def test_conv1x1_add_up2_equals_conv_add_of_up2(batch: int, monkeypatch) -> None:
+    from vmatcher_hloc.model import fine
+    from vmatcher_hloc.model.common import conv_add
+
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(16, 24, 1, bias=False).eval()
+    cl = torch.channels_last
+    x = torch.randn(batch, 16, 10, 14).contiguous(memory_format=cl)
+    y = torch.randn(batch, 24, 5, 7).contiguous(memory_format=cl)
+    calls = []
+    real = kernels.run
+    monkeypatch.setattr(kernels, "run", lambda name, kernel, *a, **k: (calls.append(kernel), real(name, kernel, *a, **k))[1])
+    buffer = torch.empty(batch, 24, 10, 14).contiguous(memory_format=cl)
+    with torch.inference_mode():
+        ref = conv_add(conv, x, _up2(y))
+        new = fine.conv1x1_add_up2(conv, x, y, buffer)
+        fresh = fine.conv1x1_add_up2(conv, x, y)
+    assert calls.count("add_up2") == 2 * batch  # the kernel ran, once per image
+    assert new.data_ptr() == buffer.data_ptr() and fresh.data_ptr() != buffer.data_ptr()
+    torch.testing.assert_close(new, ref, rtol=0, atol=1e-5)
+    torch.testing.assert_close(fresh, ref, rtol=0, atol=1e-5)
+    x.requires_grad_(True)  # autograd: the plain path
+    torch.testing.assert_close(fine.conv1x1_add_up2(conv, x, y).detach(), ref, rtol=0, atol=1e-5)
+
+
+def test_scratch_buffers_are_kept_per_name_and_thread_above_the_mmap_threshold() -> None:
+    import copy
+    import pickle
+    import threading
+
+    from vmatcher_hloc.model.common import MMAP_THRESHOLD_BYTES, ScratchBuffers
+
+    scratch = ScratchBuffers()
+    x = torch.zeros(1, 1, 4, 4)
+    get = scratch.for_inputs(x)
+    assert get("a", (1, 8, 16, 16)) is None  # small: glibc's heap reuses it anyway
+    big = (1, 64, 256, MMAP_THRESHOLD_BYTES // (4 * 64 * 256) + 8)
+    a = get("a", big)
+    assert a.shape == big and a.is_contiguous(memory_format=torch.channels_last)
+    assert get("a", big).data_ptr() == a.data_ptr() and get("b", big).data_ptr() != a.data_ptr()
+    smaller, larger = (1, 64, 256, big[3] - 4), (1, 64, 256, big[3] + 4)
+    assert get("a", smaller).data_ptr() == a.data_ptr()  # a view of the kept storage
+    assert get("a", larger).numel() == 64 * 256 * larger[3]  # grown
+    a = get("a", big)
+    other = []
+    thread = threading.Thread(target=lambda: other.append(get("a", big).data_ptr()))
+    thread.start()
+    thread.join()
+    assert other[0] != a.data_ptr()
+    assert scratch.for_inputs(x.requires_grad_(True))("a", big) is None  # autograd: nothing kept
+    assert scratch.for_inputs(x.detach().bfloat16())("a", big) is None
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert scratch.for_inputs(x.detach())("a", big) is None
+    module = VGGBackbone()
+    module.scratch = scratch
+    assert copy.deepcopy(module).scratch._store == {} and pickle.loads(pickle.dumps(module)).scratch._store == {}
+    assert len(scratch._store) == 3
+
+
+def test_kept_buffers_give_the_same_maps_and_leave_earlier_outputs_intact(monkeypatch) -> None:
+    """With every intermediate kept (threshold 0), the backbone and the fine maps equal the plain path's, and
+    a second forward does not change what the first returned (the taps and the maps are never scratch)."""
+    from vmatcher_hloc.model import common
+
+    torch.manual_seed(0)
+    backbone, fine_pre = VGGBackbone().eval(), FinePreprocess().eval()
+    backbone.fuse(), fine_pre.fuse()
+    cl = torch.channels_last
+    images = [torch.rand(2, 1, 64, 96).contiguous(memory_format=cl) for _ in range(2)]
+
+    def run() -> list:
+        outs = []
+        with torch.inference_mode():
+            for image in images:
+                f = backbone(image)
+                c = f["feats_c"][:1]
+                outs.append((f, fine_pre.half_map(c, f["feats_x2"][:1], f["feats_x1"][:1])))
+        return outs
+
+    monkeypatch.setattr(common, "MMAP_THRESHOLD_BYTES", 10 ** 12)
+    plain = run()
+    monkeypatch.setattr(common, "MMAP_THRESHOLD_BYTES", 0)
+    kept = run()
+    assert len(backbone.scratch._store) == 6 and len(fine_pre.scratch._store) == 4  # 9 blocks - 3 taps; 2 x 2
+    for (f_plain, h_plain), (f_kept, h_kept) in zip(plain, kept):
+        for key in f_plain:
+            torch.testing.assert_close(f_kept[key], f_plain[key], rtol=0, atol=1e-5)
+        torch.testing.assert_close(h_kept, h_plain, rtol=0, atol=1e-4 * h_plain.abs().max().item())

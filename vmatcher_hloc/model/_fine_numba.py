@@ -110,3 +110,30 @@ def dual_softmax_argmax_rows(sim, scale, window, out, m0, m1):
 def dual_softmax_argmax(sim: np.ndarray, scale: float, window: int, out: np.ndarray, threads: int) -> None:
     run_split(dual_softmax_argmax_rows, sim.shape[0], threads, sim, np.float32(scale), window, out)
 
+
+
+@njit(nogil=True, cache=True, boundscheck=False)
+def add_up2_rows(y, out, r0, r1):
+    """out[p, q, :] += up2(y)[p, q, :] for the output rows [r0, r1): y (h, w, C) and out (2h, 2w, C) float32,
+    channels innermost. up2 is torch's bilinear scale-2 resize (align_corners=False: source max(p / 2 - 1/4, 0),
+    the next source clamped to the border), summed in torch's order (within 1 ulp of it)."""
+    h, w, channels = y.shape
+    for p in range(r0, r1):
+        src = max((p + 0.5) * 0.5 - 0.5, 0.0)
+        i0 = int(src)
+        l1 = np.float32(src - i0)
+        l0 = np.float32(1.0) - l1
+        i1 = min(i0 + 1, h - 1)
+        for q in range(2 * w):
+            s = max((q + 0.5) * 0.5 - 0.5, 0.0)
+            j0 = int(s)
+            m1 = np.float32(s - j0)
+            m0 = np.float32(1.0) - m1
+            j1 = min(j0 + 1, w - 1)
+            for c in range(channels):  # contiguous channels: vectorised
+                out[p, q, c] += (l0 * (m0 * y[i0, j0, c] + m1 * y[i0, j1, c])
+                                 + l1 * (m0 * y[i1, j0, c] + m1 * y[i1, j1, c]))
+
+
+def add_up2(y: np.ndarray, out: np.ndarray, threads: int) -> None:
+    run_split(add_up2_rows, out.shape[0], threads, y, out)

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .common import conv_act
+from .common import ScratchBuffers, conv_act
 
 #: (in, out, stride) of block_1 ... block_9
 _BLOCKS = ((1, 64, 2), (64, 64, 1), (64, 64, 1),
@@ -37,9 +37,10 @@ class ConvBlock(nn.Module):
         self.layer: nn.Module = nn.Sequential(OrderedDict(
             conv=nn.Conv2d(cin, cout, 3, stride, padding=1, bias=True), bn=nn.BatchNorm2d(cout)))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, buffer: torch.Tensor | None = None) -> torch.Tensor:
+        """``buffer``: a kept tensor of the output's shape the fused conv may write into (:func:`conv_act`)."""
         if isinstance(self.layer, nn.Conv2d):  # fused BN: conv + ReLU as one oneDNN kernel where it applies
-            return conv_act(self.layer, x, "relu")
+            return conv_act(self.layer, x, "relu", buffer=buffer)
         return F.relu(self.layer(x), inplace=True)
 
     def fuse(self) -> None:
@@ -54,14 +55,22 @@ class VGGBackbone(nn.Module):
         super().__init__()
         for i, (cin, cout, stride) in enumerate(_BLOCKS, start=1):
             self.add_module(f"block_{i}", ConvBlock(cin, cout, stride))
+        self.scratch = ScratchBuffers()
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "scratch": ScratchBuffers()}  # kept intermediates are no part of a copy
 
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
-        # block_1 (1 -> 64 channels, cheap) computes in float32 under autocast: in bf16 it costs accuracy
-        with torch.autocast(image.device.type, enabled=False):
-            x = self.block_1(image.float())
-        out = {}
-        for i in range(2, len(_BLOCKS) + 1):
-            x = getattr(self, f"block_{i}")(x)
+        get = self.scratch.for_inputs(image)  # kept outputs of the blocks that are no tap (fp32 CPU inference)
+        x, out = image, {}
+        for i, (_, cout, stride) in enumerate(_BLOCKS, start=1):
+            shape = (x.shape[0], cout, -(-x.shape[2] // stride), -(-x.shape[3] // stride))
+            buffer = None if i in _TAPS else get(f"block_{i}", shape)
+            if i == 1:  # block_1 (1 -> 64 channels, cheap) computes in float32 under autocast: bf16 costs accuracy
+                with torch.autocast(image.device.type, enabled=False):
+                    x = self.block_1(image.float(), buffer)
+            else:
+                x = getattr(self, f"block_{i}")(x, buffer)
             if i in _TAPS:
                 out[_TAPS[i]] = x
         return out

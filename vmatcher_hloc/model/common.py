@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -94,10 +95,51 @@ def fused_dtype(x: Tensor, *params: Tensor | None) -> torch.dtype | None:
     return dtype if dtype in (torch.float32, torch.bfloat16) else None
 
 
-def conv_act(conv: nn.Conv2d, x: Tensor, act: str = "relu", slope: float = 0.01) -> Tensor:
+#: glibc serves allocations above this many bytes (its largest dynamic mmap threshold) as fresh mappings, which
+#: are page-faulted in on every use: a kept buffer (:class:`ScratchBuffers`) saves that pass over the memory
+MMAP_THRESHOLD_BYTES = 32 * 2 ** 20
+
+
+class ScratchBuffers:
+    """Large float32 channels-last intermediates of inference kept between forwards, per thread and name.
+
+    Tensors above :data:`MMAP_THRESHOLD_BYTES` come back from glibc as fresh memory that is page-faulted in on
+    every call; at mapping resolutions that costs as much as a convolution filling it. :meth:`for_inputs` hands
+    out such buffers (None for smaller ones, and outside float32 CPU inference); a buffer grows to the largest
+    size asked for. Modules holding one drop it from copies and pickles (it is no part of their state)."""
+
+    def __init__(self) -> None:
+        self._store: dict[tuple[int, str], Tensor] = {}
+
+    def for_inputs(self, *inputs: Tensor) -> Callable[[str, tuple[int, int, int, int]], Tensor | None]:
+        """``get(name, shape)`` for a forward on these inputs: a kept (N, C, H, W) channels-last float32
+        tensor (uninitialised) where they are float32 CPU tensors outside autograd and autocast, else None."""
+        x = inputs[0]
+        plain = (x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
+                 and not needs_grad(*inputs))
+        return self.get if plain else (lambda name, shape: None)
+
+    def get(self, name: str, shape: tuple[int, int, int, int]) -> Tensor | None:
+        n, c, h, w = shape
+        size = n * c * h * w
+        if size * 4 <= MMAP_THRESHOLD_BYTES:
+            return None  # glibc reuses such blocks from its heap
+        key = (threading.get_ident(), name)
+        flat = self._store.get(key)
+        if flat is None or flat.numel() < size:
+            flat = self._store[key] = torch.empty(size)
+        return flat[:size].view(n, h, w, c).permute(0, 3, 1, 2)
+
+    def clear(self) -> None:
+        self._store.clear()
+
+
+def conv_act(conv: nn.Conv2d, x: Tensor, act: str = "relu", slope: float = 0.01,
+             buffer: Tensor | None = None) -> Tensor:
     """``act(conv(x))`` for ``act`` in none / relu / leaky_relu: by :func:`winograd_conv3x3` where it applies,
-    else one oneDNN kernel (the activation as a post-op) where the ``onednn`` backend applies, else plain ops."""
-    y = winograd_conv3x3(conv, x, act, slope)
+    else one oneDNN kernel (the activation as a post-op) where the ``onednn`` backend applies, else plain ops.
+    ``buffer``: a kept channels-last tensor of the output's shape and dtype that the first two write into."""
+    y = winograd_conv3x3(conv, x, act, slope, buffer)
     if y is not None:
         return y
     if act == "none":
@@ -105,11 +147,23 @@ def conv_act(conv: nn.Conv2d, x: Tensor, act: str = "relu", slope: float = 0.01)
     dtype = fused_dtype(x, conv.weight, conv.bias)
     if dtype is not None and conv.padding_mode == "zeros":
         bias = conv.bias.to(dtype) if conv.bias is not None else None
+        if buffer is not None and buffer.dtype == dtype and buffer.is_contiguous(memory_format=torch.channels_last) \
+                and buffer.shape == (x.shape[0], conv.out_channels, *_conv_output_size(conv, x)):
+            # oneDNN's in-place form computes act(conv(x) + other) into other: zeroing a kept buffer is cheaper
+            # than page-faulting a fresh one in
+            return torch.ops.mkldnn._convolution_pointwise_.binary(
+                buffer.zero_(), x.to(dtype), conv.weight.to(dtype), bias, conv.padding, conv.stride, conv.dilation,
+                conv.groups, "add", 1.0, act, [slope] if act == "leaky_relu" else [], "")
         return torch.ops.mkldnn._convolution_pointwise(
             x.to(dtype), conv.weight.to(dtype), bias, conv.padding, conv.stride, conv.dilation, conv.groups,
             act, [slope] if act == "leaky_relu" else [], "")
     y = conv(x)
     return F.relu(y) if act == "relu" else F.leaky_relu(y, slope)
+
+
+def _conv_output_size(conv: nn.Conv2d, x: Tensor) -> tuple[int, int]:
+    return tuple((size + 2 * p - d * (k - 1) - 1) // s + 1 for size, p, d, k, s in
+                 zip(x.shape[2:], conv.padding, conv.dilation, conv.kernel_size, conv.stride))
 
 
 def conv_add(conv: nn.Conv2d, x: Tensor, other: Tensor) -> Tensor:
@@ -178,11 +232,14 @@ def _projection(n: int) -> Tensor:
     return _PROJECTIONS[n]
 
 
-def winograd_conv3x3(conv: nn.Conv2d, x: Tensor, act: str = "none", slope: float = 0.01) -> Tensor | None:
+def winograd_conv3x3(conv: nn.Conv2d, x: Tensor, act: str = "none", slope: float = 0.01,
+                     buffer: Tensor | None = None) -> Tensor | None:
     """``act(conv(x))`` by Winograd F(4x4, 3x3): per block of output tiles, the numba input transform, 36
     GEMMs (``torch.bmm``) and the output transform with bias and activation. 4x fewer multiplications than
     the direct convolution, with float32 errors of ~1e-5 of the output's range (direct: ~2e-6). None where
-    it does not apply (:func:`winograd_pays`) or a kernel failed (the caller then runs the convolution)."""
+    it does not apply (:func:`winograd_pays`) or a kernel failed (the caller then runs the convolution).
+    ``buffer``: a channels-last float32 tensor of the output's shape to write into (a kept scratch tensor:
+    a fresh one above glibc's mmap threshold, 32 MB, page-faults on every call), else a new one."""
     from . import kernels
 
     if not winograd_pays(conv, x):
@@ -191,8 +248,12 @@ def winograd_conv3x3(conv: nn.Conv2d, x: Tensor, act: str = "none", slope: float
     tiles_h, tiles_w = -(-height // 4), -(-width // 4)
     u = winograd_weights(conv)
     bias = (conv.bias.detach() if conv.bias is not None else x.new_zeros(conv.out_channels)).contiguous()
-    y = torch.empty(n, conv.out_channels, height, width, dtype=x.dtype, device=x.device,
-                    memory_format=torch.channels_last)
+    shape = (n, conv.out_channels, height, width)
+    if buffer is not None and buffer.shape == shape and buffer.dtype == x.dtype and \
+            buffer.is_contiguous(memory_format=torch.channels_last):
+        y = buffer
+    else:
+        y = torch.empty(shape, dtype=x.dtype, device=x.device, memory_format=torch.channels_last)
     rows = max(1, WINOGRAD_TILES_PER_BLOCK // tiles_w)
     v = x.new_empty(36, rows * tiles_w, conv.in_channels)
     m = x.new_empty(36, rows * tiles_w, conv.out_channels)

@@ -10,7 +10,7 @@ from torch import nn
 from ..config import FineMatchingConfig
 from .backbone import fuse_conv_bn
 from . import kernels
-from .common import GridSize, conv_act, conv_add, needs_grad, numpy_rows, tokens_to_map
+from .common import GridSize, ScratchBuffers, conv_act, conv_add, needs_grad, numpy_rows, tokens_to_map
 
 
 def conv1x1(cin: int, cout: int) -> nn.Conv2d:
@@ -131,6 +131,34 @@ def crops_pay(feats_x1: torch.Tensor, windows: int) -> bool:
     return windows * CROP_PIXELS_PER_WINDOW <= feats_x1.shape[0] * feats_x1.shape[2] * feats_x1.shape[3]
 
 
+def conv1x1_add_up2(conv: nn.Conv2d, x: torch.Tensor, y: torch.Tensor,
+                    buffer: torch.Tensor | None = None) -> torch.Tensor:
+    """``conv(x) + up2(y)`` (``conv``: 1x1, no bias; ``y`` at half ``x``'s size). Where the "fine" backend
+    applies (float32 channels-last inference, no autocast) one GEMM writes the conv into ``buffer`` (or a new
+    tensor) and the kernel adds up2(y) in place: the full-size up2 map is never built (it cost more than the
+    conv), and a kept ``buffer`` is not page-faulted in again. Elsewhere ``conv_add(conv, x, up2(y))``."""
+    n, cin, height, width = x.shape
+    cout = conv.out_channels
+    fast = (kernels.applies("fine", x, y, conv.weight) is not None and not torch.is_autocast_enabled("cpu")
+            and x.dtype == y.dtype == conv.weight.dtype == torch.float32 and conv.bias is None
+            and conv.kernel_size == (1, 1) and conv.groups == 1 and y.shape == (n, cout, height // 2, width // 2)
+            and height % 2 == 0 and width % 2 == 0 and x.is_contiguous(memory_format=torch.channels_last)
+            and y.is_contiguous(memory_format=torch.channels_last))
+    if fast:
+        shape = (n, cout, height, width)
+        out = buffer if buffer is not None and buffer.shape == shape and buffer.dtype == torch.float32 and \
+            buffer.is_contiguous(memory_format=torch.channels_last) else \
+            torch.empty(shape, memory_format=torch.channels_last)
+        out_hwc = out.permute(0, 2, 3, 1)
+        torch.mm(x.permute(0, 2, 3, 1).reshape(-1, cin), conv.weight.view(cout, cin).t(),
+                 out=out_hwc.view(-1, cout))
+        y_hwc = y.permute(0, 2, 3, 1)
+        if all(kernels.run("fine", "add_up2", y_hwc[b].numpy(), out_hwc[b].numpy(), torch.get_num_threads())
+               for b in range(n)):
+            return out
+    return conv_add(conv, x, _up2(y))
+
+
 def conv_float_output(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
     """``conv(x)``; where CPU autocast (or ``x``) is bf16 / fp16, the float32 conv of the operands rounded to
     that dtype, whose result is not rounded (the fine features' rounding moves stage-1 argmaxes)."""
@@ -143,11 +171,13 @@ def conv_float_output(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
                         conv.dilation, conv.groups)
 
 
-def conv_bn_leaky_conv(seq: nn.Sequential, x: torch.Tensor, float_output: bool = False) -> torch.Tensor:
+def conv_bn_leaky_conv(seq: nn.Sequential, x: torch.Tensor, float_output: bool = False,
+                       hidden_buffer: torch.Tensor | None = None) -> torch.Tensor:
     """``layer*_outconv2``: conv3x3 -> BN (Identity after :meth:`FinePreprocess.fuse`) -> LeakyReLU -> conv3x3;
-    ``float_output``: the last conv by :func:`conv_float_output`."""
+    ``float_output``: the last conv by :func:`conv_float_output`; ``hidden_buffer``: where the Winograd path
+    may write the hidden map (:func:`~.common.winograd_conv3x3`)."""
     if isinstance(seq[1], nn.Identity):  # BN fused into the conv: conv + LeakyReLU as one kernel
-        hidden = conv_act(seq[0], x, "leaky_relu", seq[2].negative_slope)
+        hidden = conv_act(seq[0], x, "leaky_relu", seq[2].negative_slope, hidden_buffer)
     else:
         hidden = seq[2](seq[1](seq[0](x)))
     return conv_float_output(seq[3], hidden) if float_output else conv_act(seq[3], hidden, "none")
@@ -168,14 +198,24 @@ class FinePreprocess(nn.Module):
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        self.scratch = ScratchBuffers()
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "scratch": ScratchBuffers()}  # kept intermediates are no part of a copy
 
     def half_map(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor) -> torch.Tensor:
         """The fine map before its last up2: (B, 64, H/2, W/2)."""
-        c = _up2(self.layer3_outconv(feat_c))
-        x2 = _up2(conv_bn_leaky_conv(self.layer2_outconv2, conv_add(self.layer2_outconv, feats_x2, c)))
+        get = self.scratch.for_inputs(feat_c, feats_x2, feats_x1)  # kept intermediates (fp32 CPU inference)
+        levels = []
+        for tap, seq, name in ((feats_x2, self.layer2_outconv2, "quarter"), (feats_x1, self.layer1_outconv2, "half")):
+            shape = (tap.shape[0], seq[0].in_channels, *tap.shape[2:])
+            levels.append((tap, seq, get(f"{name}_sum", shape), get(f"{name}_hidden", shape)))
+        (tap2, seq2, sum2, hidden2), (tap1, seq1, sum1, hidden1) = levels
+        x2 = conv_bn_leaky_conv(seq2, conv1x1_add_up2(self.layer2_outconv, tap2, self.layer3_outconv(feat_c), sum2),
+                                hidden_buffer=hidden2)
         # the fine features in float32 under bf16 autocast: their bf16 rounding moves stage-1 pixels
-        return conv_bn_leaky_conv(self.layer1_outconv2, conv_add(self.layer1_outconv, feats_x1, x2),
-                                  float_output=True)
+        return conv_bn_leaky_conv(seq1, conv1x1_add_up2(self.layer1_outconv, tap1, x2, sum1), float_output=True,
+                                  hidden_buffer=hidden1)
 
     def half_map_at(self, feat_c: torch.Tensor, feats_x2: torch.Tensor, feats_x1: torch.Tensor,
                     b_ids: torch.Tensor, cell_ids: torch.Tensor, grid_w: int, block: int = 256) -> torch.Tensor:
