@@ -800,8 +800,33 @@ def test_kept_buffers_give_the_same_maps_and_leave_earlier_outputs_intact(monkey
     plain = run()
     monkeypatch.setattr(common, "MMAP_THRESHOLD_BYTES", 0)
     kept = run()
-    assert len(backbone.scratch._store) == 6 and len(fine_pre.scratch._store) == 4  # 9 blocks - 3 taps; 2 x 2
+    assert len(backbone.scratch._store) == 2 and len(fine_pre.scratch._store) == 2  # slots a and b each
     for (f_plain, h_plain), (f_kept, h_kept) in zip(plain, kept):
         for key in f_plain:
             torch.testing.assert_close(f_kept[key], f_plain[key], rtol=0, atol=1e-5)
         torch.testing.assert_close(h_kept, h_plain, rtol=0, atol=1e-4 * h_plain.abs().max().item())
+
+
+def test_one_set_of_kept_buffers_serves_the_model_and_keeps_its_outputs(monkeypatch) -> None:
+    """VMatcher shares one ScratchBuffers among its parts; with every intermediate kept (threshold 0) the
+    forward gives the plain path's matches, and copies of the model start without kept buffers."""
+    import copy
+
+    from vmatcher_hloc.model import common
+    from vmatcher_hloc.model.common import ScratchBuffers
+
+    torch.manual_seed(0)
+    matcher = load_model("T", weights="random", device="cpu", precision="fp32", opt=True,
+                         thr=-1e4)
+    holders = [m for m in matcher.net.modules() if isinstance(getattr(m, "scratch", None), ScratchBuffers)]
+    assert len({id(m.scratch) for m in holders}) == 1 and len(holders) >= 3 + len(matcher.net.vim_layers) // 2
+    image0, image1 = torch.rand(1, 1, 96, 128), torch.rand(1, 1, 96, 128)
+    monkeypatch.setattr(common, "MMAP_THRESHOLD_BYTES", 10 ** 12)
+    plain = matcher.forward(image0, image1, return_conf_matrix=False)
+    monkeypatch.setattr(common, "MMAP_THRESHOLD_BYTES", 0)
+    kept = matcher.forward(image0, image1, return_conf_matrix=False)
+    assert {name for _, name in holders[0].scratch._store} == {"a", "b"}
+    assert len(plain["mkpts0_f"]) > 20
+    for key in ("mkpts0_f", "mkpts1_f", "mconf"):
+        torch.testing.assert_close(kept[key], plain[key], rtol=1e-4, atol=1e-3)
+    assert copy.deepcopy(matcher.net).backbone.scratch._store == {}

@@ -65,7 +65,7 @@ class VGGBackbone(nn.Module):
         x, out = image, {}
         for i, (_, cout, stride) in enumerate(_BLOCKS, start=1):
             shape = (x.shape[0], cout, -(-x.shape[2] // stride), -(-x.shape[3] // stride))
-            buffer = None if i in _TAPS else get(f"block_{i}", shape)
+            buffer = None if i in _TAPS else get("a" if i % 3 == 1 else "b", shape)  # the taps: fresh tensors
             if i == 1:  # block_1 (1 -> 64 channels, cheap) computes in float32 under autocast: bf16 costs accuracy
                 with torch.autocast(image.device.type, enabled=False):
                     x = self.block_1(image.float(), buffer)

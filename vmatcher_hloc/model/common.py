@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -101,34 +102,47 @@ MMAP_THRESHOLD_BYTES = 32 * 2 ** 20
 
 
 class ScratchBuffers:
-    """Large float32 channels-last intermediates of inference kept between forwards, per thread and name.
+    """Large float32 intermediates of inference kept between forwards, per thread and slot.
 
     Tensors above :data:`MMAP_THRESHOLD_BYTES` come back from glibc as fresh memory that is page-faulted in on
     every call; at mapping resolutions that costs as much as a convolution filling it. :meth:`for_inputs` hands
-    out such buffers (None for smaller ones, and outside float32 CPU inference); a buffer grows to the largest
-    size asked for. Modules holding one drop it from copies and pickles (it is no part of their state)."""
+    out such buffers (None for smaller ones, and outside float32 CPU inference); a slot grows to the largest
+    size asked for. The model uses two slots, "a" and "b", shared by all its parts (:meth:`share`): a slot
+    holds an intermediate that is dead before its user returns, and an operation never writes the slot it
+    reads. Outputs that leave a module (backbone taps, fine maps, layer outputs) are fresh tensors. Modules
+    holding one drop it from copies and pickles (it is no part of their state)."""
 
     def __init__(self) -> None:
         self._store: dict[tuple[int, str], Tensor] = {}
 
-    def for_inputs(self, *inputs: Tensor) -> Callable[[str, tuple[int, int, int, int]], Tensor | None]:
-        """``get(name, shape)`` for a forward on these inputs: a kept (N, C, H, W) channels-last float32
-        tensor (uninitialised) where they are float32 CPU tensors outside autograd and autocast, else None."""
+    def for_inputs(self, *inputs: Tensor) -> Callable[[str, tuple[int, ...]], Tensor | None]:
+        """``get(name, shape)`` for a forward on these inputs: a kept float32 tensor of ``shape``
+        (uninitialised; (N, C, H, W) channels-last, other shapes contiguous) where they are float32 CPU tensors
+        outside autograd and autocast and it exceeds the mmap threshold, else None."""
         x = inputs[0]
         plain = (x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
                  and not needs_grad(*inputs))
         return self.get if plain else (lambda name, shape: None)
 
-    def get(self, name: str, shape: tuple[int, int, int, int]) -> Tensor | None:
-        n, c, h, w = shape
-        size = n * c * h * w
+    def get(self, name: str, shape: tuple[int, ...]) -> Tensor | None:
+        size = math.prod(shape)
         if size * 4 <= MMAP_THRESHOLD_BYTES:
             return None  # glibc reuses such blocks from its heap
         key = (threading.get_ident(), name)
         flat = self._store.get(key)
         if flat is None or flat.numel() < size:
             flat = self._store[key] = torch.empty(size)
-        return flat[:size].view(n, h, w, c).permute(0, 3, 1, 2)
+        if len(shape) == 4:
+            n, c, h, w = shape
+            return flat[:size].view(n, h, w, c).permute(0, 3, 1, 2)
+        return flat[:size].view(shape)
+
+    def share(self, module: nn.Module) -> None:
+        """Make every submodule of ``module`` that keeps buffers use this one (its parts run one after
+        another, so two slots serve the whole model)."""
+        for sub in module.modules():
+            if isinstance(getattr(sub, "scratch", None), ScratchBuffers):
+                sub.scratch = self
 
     def clear(self) -> None:
         self._store.clear()

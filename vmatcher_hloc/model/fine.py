@@ -207,9 +207,9 @@ class FinePreprocess(nn.Module):
         """The fine map before its last up2: (B, 64, H/2, W/2)."""
         get = self.scratch.for_inputs(feat_c, feats_x2, feats_x1)  # kept intermediates (fp32 CPU inference)
         levels = []
-        for tap, seq, name in ((feats_x2, self.layer2_outconv2, "quarter"), (feats_x1, self.layer1_outconv2, "half")):
+        for tap, seq in ((feats_x2, self.layer2_outconv2), (feats_x1, self.layer1_outconv2)):
             shape = (tap.shape[0], seq[0].in_channels, *tap.shape[2:])
-            levels.append((tap, seq, get(f"{name}_sum", shape), get(f"{name}_hidden", shape)))
+            levels.append((tap, seq, get("a", shape), get("b", shape)))  # the sum in slot a, the hidden map in b
         (tap2, seq2, sum2, hidden2), (tap1, seq1, sum1, hidden1) = levels
         x2 = conv_bn_leaky_conv(seq2, conv1x1_add_up2(self.layer2_outconv, tap2, self.layer3_outconv(feat_c), sum2),
                                 hidden_buffer=hidden2)

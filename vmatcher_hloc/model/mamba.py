@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import MambaConfig
-from .common import GridSize, fused_dtype, map_pair
+from .common import GridSize, ScratchBuffers, fused_dtype, map_pair
 from .scan import selective_scan
 
 
@@ -52,6 +52,10 @@ class MambaVisionMixer(nn.Module):
                 self.add_module(f"conv1d_{branch}{suffix}", nn.Conv1d(
                     half, half, cfg.d_conv, padding=cfg.d_conv // 2, groups=half, bias=False))
         self.directions = directions
+        self.scratch = ScratchBuffers()
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "scratch": ScratchBuffers()}  # kept intermediates are no part of a copy
 
     def _init_dt_proj(self, rank: int, width: int) -> nn.Linear:
         cfg = self.cfg
@@ -85,7 +89,12 @@ class MambaVisionMixer(nn.Module):
         return torch.cat([y.transpose(1, 2).to(z.dtype), z], dim=-1)
 
     def forward_single(self, u: torch.Tensor) -> torch.Tensor:
-        xz = self.in_proj(u)
+        xz_out = self.scratch.for_inputs(u, self.in_proj.weight)("a", (*u.shape[:-1], self.cfg.d_inner))
+        if xz_out is None:
+            xz = self.in_proj(u)
+        else:  # a large map: the projection into a kept buffer
+            xz = torch.mm(u.reshape(-1, u.shape[-1]), self.in_proj.weight.t(),
+                          out=xz_out.view(-1, xz_out.shape[-1])).view(xz_out.shape)
         y = self._branch(xz, "")
         if self.cfg.bidirectional:
             y = y + self._branch(xz.flip(1), "_b").flip(1)

@@ -13,7 +13,7 @@ from ..config import VMatcherConfig
 from .backbone import VGGBackbone
 from .blocks import RMSNorm, build_blocks, run_blocks
 from .coarse import CoarseMatching
-from .common import GridSize, map_pair, map_to_tokens, needs_grad
+from .common import GridSize, ScratchBuffers, map_pair, map_to_tokens, needs_grad
 from .fine import FineMatching, FinePreprocess
 
 
@@ -71,6 +71,7 @@ class VMatcher(nn.Module):
         self.fine_preprocess = FinePreprocess(config.backbone.block_dims, config.fine.fine_window_size)
         self.coarse_matching = CoarseMatching(config.coarse)
         self.fine_matching = FineMatching(config.fine)
+        ScratchBuffers().share(self)  # one set of kept large intermediates for the whole model
 
     def encode(self, image0: torch.Tensor, image1: torch.Tensor, valid_hw0: GridSize | None = None,
                valid_hw1: GridSize | None = None, features: tuple[dict, dict] | None = None) -> dict:
