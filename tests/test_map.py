@@ -179,7 +179,8 @@ def test_no_overlap_is_no_model_with_exit_code_1_and_a_rerun_reuses_the_matching
 
 
 def test_mapper_trials_reach_the_mapper(tmp_path, monkeypatch, scene_files):
-    """``map --mapper-trials N`` -> map_images -> reconstruction.main; without it the library default stands."""
+    """``map --mapper-trials N`` / ``--no-camera-repair`` -> map_images -> reconstruction.main; without them the
+    library defaults stand."""
     import vmatcher_hloc.sfm.mapping as mapping
     from vmatcher_hloc.sfm.reconstruction import DEFAULT_MAPPER_TRIALS
 
@@ -187,7 +188,9 @@ def test_mapper_trials_reach_the_mapper(tmp_path, monkeypatch, scene_files):
     seen = []
     monkeypatch.setattr(mapping, "match_dense", lambda conf, pairs, images, outputs, **kw: (outputs / "f.h5",
                                                                                           outputs / "m.h5"))
-    monkeypatch.setattr(mapping, "reconstruct", lambda *a, mapper_trials, **kw: seen.append(mapper_trials))
+    monkeypatch.setattr(mapping, "reconstruct",
+                        lambda *a, mapper_trials, repair_cameras, **kw: seen.append((mapper_trials, repair_cameras)))
     args = ["map", "--images", str(files.images), "--outputs", str(tmp_path / "out"), "--weights", "random"]
     assert cli.main(args + ["--mapper-trials", "1"]) == 1 and cli.main(args) == 1  # (no model: reconstruct is fake)
-    assert seen == [1, DEFAULT_MAPPER_TRIALS]
+    assert cli.main(args + ["--no-camera-repair"]) == 1
+    assert seen == [(1, True), (DEFAULT_MAPPER_TRIALS, True), (DEFAULT_MAPPER_TRIALS, False)]
