@@ -829,4 +829,5 @@ def test_one_set_of_kept_buffers_serves_the_model_and_keeps_its_outputs(monkeypa
     assert len(plain["mkpts0_f"]) > 20
     for key in ("mkpts0_f", "mkpts1_f", "mconf"):
         torch.testing.assert_close(kept[key], plain[key], rtol=1e-4, atol=1e-3)
-    assert copy.deepcopy(matcher.net).backbone.scratch._store == {}
+    copied = copy.deepcopy(matcher.net)
+    assert copied.backbone.scratch._store == {} and copied.backbone.scratch is copied.fine_preprocess.scratch

@@ -73,6 +73,10 @@ class VMatcher(nn.Module):
         self.fine_matching = FineMatching(config.fine)
         ScratchBuffers().share(self)  # one set of kept large intermediates for the whole model
 
+    def __setstate__(self, state: dict) -> None:
+        super().__setstate__(state)
+        ScratchBuffers().share(self)  # a copy or an unpickled model shares one set again
+
     def encode(self, image0: torch.Tensor, image1: torch.Tensor, valid_hw0: GridSize | None = None,
                valid_hw1: GridSize | None = None, features: tuple[dict, dict] | None = None) -> dict:
         """Backbone and layer stack -> coarse features after ``norm_f`` (fp32) and the fine backbone taps.
