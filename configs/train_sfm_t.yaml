@@ -28,6 +28,7 @@ data:
     img_resize: 384           # longest side, floored to /8, zero-padded square
     depth_pad: 640            # the scenes are written at most 640 px (make_training_scenes --max-side)
     symmetric: true           # each pair in both orders
+    max_angle: 0.0            # turn each pair's second view by up to this many degrees about its optical axis
   sources: [data, "skimage:all"]
   holdout: [st_pauls_cathedral, united_states_capitol, cour_carree_markers, seq-04, "skimage:coffee",
             "skimage:chelsea", "skimage:astronaut"]
