@@ -144,8 +144,11 @@ class ScratchBuffers:
             if isinstance(getattr(sub, "scratch", None), ScratchBuffers):
                 sub.scratch = self
 
-    def clear(self) -> None:
-        self._store.clear()
+
+def fits(buffer: Tensor | None, shape: tuple[int, ...], dtype: torch.dtype) -> bool:
+    """Whether ``buffer`` can take an output of this shape and dtype in place (channels-last)."""
+    return (buffer is not None and tuple(buffer.shape) == tuple(shape) and buffer.dtype == dtype
+            and buffer.is_contiguous(memory_format=torch.channels_last))
 
 
 def conv_act(conv: nn.Conv2d, x: Tensor, act: str = "relu", slope: float = 0.01,
@@ -161,8 +164,7 @@ def conv_act(conv: nn.Conv2d, x: Tensor, act: str = "relu", slope: float = 0.01,
     dtype = fused_dtype(x, conv.weight, conv.bias)
     if dtype is not None and conv.padding_mode == "zeros":
         bias = conv.bias.to(dtype) if conv.bias is not None else None
-        if buffer is not None and buffer.dtype == dtype and buffer.is_contiguous(memory_format=torch.channels_last) \
-                and buffer.shape == (x.shape[0], conv.out_channels, *_conv_output_size(conv, x)):
+        if fits(buffer, (x.shape[0], conv.out_channels, *_conv_output_size(conv, x)), dtype):
             # oneDNN's in-place form computes act(conv(x) + other) into other: zeroing a kept buffer is cheaper
             # than page-faulting a fresh one in
             return torch.ops.mkldnn._convolution_pointwise_.binary(
@@ -263,11 +265,8 @@ def winograd_conv3x3(conv: nn.Conv2d, x: Tensor, act: str = "none", slope: float
     u = winograd_weights(conv)
     bias = (conv.bias.detach() if conv.bias is not None else x.new_zeros(conv.out_channels)).contiguous()
     shape = (n, conv.out_channels, height, width)
-    if buffer is not None and buffer.shape == shape and buffer.dtype == x.dtype and \
-            buffer.is_contiguous(memory_format=torch.channels_last):
-        y = buffer
-    else:
-        y = torch.empty(shape, dtype=x.dtype, device=x.device, memory_format=torch.channels_last)
+    y = buffer if fits(buffer, shape, x.dtype) else torch.empty(shape, dtype=x.dtype, device=x.device,
+                                                               memory_format=torch.channels_last)
     rows = max(1, WINOGRAD_TILES_PER_BLOCK // tiles_w)
     v = x.new_empty(36, rows * tiles_w, conv.in_channels)
     m = x.new_empty(36, rows * tiles_w, conv.out_channels)

@@ -10,7 +10,7 @@ from torch import nn
 from ..config import FineMatchingConfig
 from .backbone import fuse_conv_bn
 from . import kernels
-from .common import GridSize, ScratchBuffers, conv_act, conv_add, needs_grad, numpy_rows, tokens_to_map
+from .common import GridSize, ScratchBuffers, conv_act, conv_add, fits, needs_grad, numpy_rows, tokens_to_map
 
 
 def conv1x1(cin: int, cout: int) -> nn.Conv2d:
@@ -146,9 +146,7 @@ def conv1x1_add_up2(conv: nn.Conv2d, x: torch.Tensor, y: torch.Tensor,
             and y.is_contiguous(memory_format=torch.channels_last))
     if fast:
         shape = (n, cout, height, width)
-        out = buffer if buffer is not None and buffer.shape == shape and buffer.dtype == torch.float32 and \
-            buffer.is_contiguous(memory_format=torch.channels_last) else \
-            torch.empty(shape, memory_format=torch.channels_last)
+        out = buffer if fits(buffer, shape, torch.float32) else torch.empty(shape, memory_format=torch.channels_last)
         out_hwc = out.permute(0, 2, 3, 1)
         torch.mm(x.permute(0, 2, 3, 1).reshape(-1, cin), conv.weight.view(cout, cin).t(),
                  out=out_hwc.view(-1, cout))
