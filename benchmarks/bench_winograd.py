@@ -4,7 +4,8 @@ For each conv of VMatcher's backbone and fine preprocessing (input / output chan
 runs at) and each image size: the median time of ``common.winograd_conv3x3`` and of the fused oneDNN
 conv + ReLU (the path it replaces), and the largest error of each against the float64 convolution,
 relative to the output's largest magnitude. ``WINOGRAD_MIN_CHANNELS`` in ``model/common.py`` comes from
-this table: convs with 64 inputs are transform-bound and do not gain (the script times them anyway).
+this table: convs with 64 inputs are transform-bound; they lost on AVX-512 and gain on AVX2 (Zen 3), so the
+threshold is 64 on AVX2 CPUs and 128 elsewhere (the script times every conv anyway).
 
 ``--pairs DIR`` adds the whole forward (shipped VMatcher-T, Opt, fp32) on the TUM pair at 640x480 and the
 Sceaux pair at 1024x768 of ``bench_matchers.py`` for each ``--min-channels`` threshold (``off``: oneDNN only),

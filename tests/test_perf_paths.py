@@ -624,15 +624,20 @@ def test_winograd_conv_equals_the_direct_conv(act: str, monkeypatch) -> None:
 
 
 @pytest.mark.skipif(not HAS_NUMBA, reason="numba missing")
-def test_winograd_applies_only_where_it_pays_and_follows_weight_updates() -> None:
+def test_winograd_applies_only_where_it_pays_and_follows_weight_updates(monkeypatch) -> None:
+    from vmatcher_hloc.model import common
     from vmatcher_hloc.model.common import winograd_conv3x3, winograd_pays
 
+    monkeypatch.setattr(common, "WINOGRAD_MIN_CHANNELS", 128)  # the AVX-512 threshold (AVX2 CPUs: 64)
     conv = torch.nn.Conv2d(128, 128, 3, 1, 1).eval()
     x = _nhwc(1, 128, 12, 12)
     with torch.no_grad():
         assert winograd_pays(conv, x)
         assert not winograd_pays(conv, x.contiguous())  # NCHW
         assert not winograd_pays(torch.nn.Conv2d(64, 128, 3, 1, 1), _nhwc(1, 64, 12, 12))  # too few inputs
+        monkeypatch.setattr(common, "WINOGRAD_MIN_CHANNELS", 64)
+        assert winograd_pays(torch.nn.Conv2d(64, 128, 3, 1, 1), _nhwc(1, 64, 12, 12))
+        monkeypatch.setattr(common, "WINOGRAD_MIN_CHANNELS", 128)
         assert not winograd_pays(torch.nn.Conv2d(128, 128, 3, 2, 1), x)  # stride 2
         assert not winograd_pays(torch.nn.Conv2d(128, 128, 1), x)
         assert not winograd_pays(conv, x.bfloat16())
@@ -695,21 +700,23 @@ def test_winograd_path_keeps_the_matches(monkeypatch) -> None:
 
     monkeypatch.setattr(common, "winograd_conv3x3", spy)
     out = {}
-    for name, channels in (("winograd", 128), ("direct", 10 ** 9)):
+    # backbone blocks 5, 6, 8, 9 (both images at once) and the 4 fine convs per image; from 64 inputs on
+    # also blocks 2 and 3
+    from_128 = [(128, 128, 2)] * 2 + [(256, 256, 2)] * 2 + [(256, 256, 1), (256, 128, 1), (128, 128, 1),
+                                                            (128, 64, 1)] * 2
+    expected = {"winograd64": sorted(from_128 + [(64, 64, 2)] * 2), "winograd128": sorted(from_128), "direct": []}
+    for name, channels in (("winograd64", 64), ("winograd128", 128), ("direct", 10 ** 9)):
         monkeypatch.setattr(common, "WINOGRAD_MIN_CHANNELS", channels)
         with torch.inference_mode():
             out[name] = matcher.net(*images)
         taken = sorted((i, o, n) for i, o, n, used in ran if used)
         ran.clear()
-        if name == "winograd":  # backbone blocks 5, 6, 8, 9 (both images at once) and the 4 fine convs per image
-            assert taken == sorted([(128, 128, 2)] * 2 + [(256, 256, 2)] * 2
-                                   + [(256, 256, 1), (256, 128, 1), (128, 128, 1), (128, 64, 1)] * 2), taken
-        else:
-            assert taken == []
+        assert taken == expected[name], (name, taken)
     assert len(out["direct"]["i_ids"]) > 200
-    for key in ("b_ids", "i_ids", "j_ids"):
-        assert torch.equal(out["winograd"][key], out["direct"][key]), key
-    torch.testing.assert_close(out["winograd"]["mkpts1_f"], out["direct"]["mkpts1_f"], rtol=0, atol=1e-3)
+    for name in ("winograd64", "winograd128"):
+        for key in ("b_ids", "i_ids", "j_ids"):
+            assert torch.equal(out[name][key], out["direct"][key]), (name, key)
+        torch.testing.assert_close(out[name]["mkpts1_f"], out["direct"]["mkpts1_f"], rtol=0, atol=1e-3)
 
 
 # ---------------------------------------------------------------------------------------------------------------

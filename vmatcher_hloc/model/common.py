@@ -194,9 +194,14 @@ def conv_add(conv: nn.Conv2d, x: Tensor, other: Tensor) -> Tensor:
     return conv(x) + other
 
 
-#: Winograd pays from this many input channels on (benchmarks/bench_winograd.py, docs/BENCHMARKS.md: with
-#: 64 the transforms dominate and it is slower than oneDNN's direct convolution)
-WINOGRAD_MIN_CHANNELS = 128
+def _winograd_min_channels() -> int:
+    """Winograd pays from this many input channels on (benchmarks/bench_winograd.py, docs/BENCHMARKS.md). With
+    64 inputs the transforms weigh most: on AVX-512, whose direct convolution is faster, it lost (0.49-0.80x);
+    on AVX2 (AMD Zen 3) it gains 1.4x per conv and 2-4 % of the whole forward."""
+    return 64 if torch.backends.cpu.get_cpu_capability() == "AVX2" else 128
+
+
+WINOGRAD_MIN_CHANNELS = _winograd_min_channels()
 #: output tiles (4 x 4 pixels) transformed and multiplied per block: the block's buffers stay in cache and
 #: under glibc's mmap threshold (fresh, page-faulting memory otherwise)
 WINOGRAD_TILES_PER_BLOCK = 320
