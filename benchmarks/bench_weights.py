@@ -5,7 +5,8 @@
    22.5 deg and zoomed within [1/sqrt(2.5), sqrt(2.5)], so pairs differ by up to 45 deg and 2.5x;
    OpenCV RANSAC 3 px on the top 1024 matches, corner-error AUC@3/5/10 px (``eval homography-folder``).
 2. **The same up to 180 deg with the rotation search**: views rotated by up to 90 deg each, VMatcher with
-   ``rotations=[0, 90, 180, 270]``; SIFT as it is (rotation-invariant).
+   ``rotations=[0, 90, 180, 270]`` (``--search-angles``, e.g. ``0 45 90 135 180 225 270 315``); SIFT as it is
+   (rotation-invariant).
 3. **Relative pose on a wide-baseline scene** (``--pose-scene``, default the sacre_coeur photos) against
    pycolmap's SIFT reconstruction of it (built on first use under ``--work``): every pair sharing 20 points,
    long side 1024, PoseLib LO-RANSAC 2 px, 5 runs per pair, AUC@5/10/20 deg (``eval colmap-pairs``). Caveats:
@@ -30,6 +31,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from vmatcher_hloc import evaluation as E  # noqa: E402
 from vmatcher_hloc import load_model  # noqa: E402
+from vmatcher_hloc.rotation import parse_rotations  # noqa: E402
 
 HELD_OUT_PHOTOS = ("st_pauls_cathedral_*", "united_states_capitol_*")
 HELD_OUT_SKIMAGE = ("skimage:coffee", "skimage:chelsea", "skimage:astronaut")
@@ -74,12 +76,14 @@ def main() -> None:
                         help="wide-baseline image folder (default PHOTOS/sacre_coeur/mapping)")
     parser.add_argument("--checks", nargs="+", choices=CHECKS, default=list(CHECKS),
                         help="which checks to run (default all): zoom = 1, rotation = 2, pose = 3")
+    parser.add_argument("--search-angles", type=float, nargs="+", default=list(ROTATIONS),
+                        help="the rotation search of check 2 (default 0 90 180 270)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/bench_weights"), help="SIFT models and reports")
     args = parser.parse_args()
     images = held_out_images(args.photos)
     homography_checks = {"zoom": ("homographies <= 45 deg, <= 2.5x", dict(max_angle=22.5), (0,)),
                          "rotation": ("homographies <= 180 deg, <= 2.5x, rotation search", dict(max_angle=90.0),
-                                      ROTATIONS)}
+                                      tuple(args.search_angles))}
     rows = []
     for title, geometry, rotations in (check for key, check in homography_checks.items() if key in args.checks):
         matchers = {w: E.VMatcherPairs(load_model("T", w, "cpu", "fp32", rotations=list(rotations)))
@@ -87,6 +91,8 @@ def main() -> None:
         result = E.evaluate_homography_folder(images, {**matchers, "SIFT": E.SiftPairs()}, args.pairs,
                                               (256, 256), 777, max_zoom=ZOOM_PER_VIEW, estimators=("opencv",),
                                               **geometry)
+        if len(rotations) > 1:
+            title += f" {list(parse_rotations(rotations))}"
         E.write_report(result, args.work / title.split(",")[0].replace(" ", "_").replace("<=", "le"))
         rows += [(title, w, aucs(result, w, "opencv"), aucs(result, "SIFT", "opencv")) for w in args.weights]
     if "pose" in args.checks:

@@ -16,8 +16,8 @@ from vmatcher_hloc.api import Matcher
 from vmatcher_hloc.h5io import Staging, names_to_pair
 from vmatcher_hloc.matching import dense, get_conf
 from vmatcher_hloc.matching.core import fingerprint
-from vmatcher_hloc.rotation import (MIN_INLIERS, parse_rotations, rotate_image, select_rotation,
-                                    unrotate_keypoints)
+from vmatcher_hloc.rotation import (MIN_INLIERS, inside, parse_rotations, rotate_image, select_rotation,
+                                    turned_size, unrotate_keypoints)
 
 from tests.helpers import FIXTURES
 
@@ -94,8 +94,10 @@ def test_parse_rotations() -> None:
     assert parse_rotations(None) == parse_rotations([]) == parse_rotations([0]) == (0,)
     assert parse_rotations([270, 0, -90, 90.0, 180, 360]) == (0, 90, 180, 270)  # normalised, deduplicated
     assert parse_rotations([180, 90]) == (180, 90)  # without 0 the first given angle is the fallback
-    for bad in ([45], [0, 90.5], [float("nan")]):
-        with pytest.raises(ValueError, match="not a multiple of 90 degrees"):
+    assert parse_rotations([0, 45.0, -45, 22.5, 405]) == (0, 22.5, 45, 315)  # any angle; ints where integral
+    assert all(isinstance(a, int) for a in parse_rotations(np.arange(0.0, 360.0, 45.0)))
+    for bad in ([float("nan")], [0, float("inf")]):
+        with pytest.raises(ValueError, match="not a finite angle"):
             parse_rotations(bad)
     with pytest.raises(ValueError, match="not an angle"):
         parse_rotations(["90"])
@@ -117,6 +119,55 @@ def test_turn_and_map_back_are_exact(quarters: int) -> None:
     points = np.array([[0.25, 0.75], [17.5, 3.125], [39.0, 23.0], [-0.5, -0.5]], np.float32)
     moved = torch.from_numpy(turn_points(points, quarters, (h, w)).astype(np.float32))
     assert torch.equal(unrotate_keypoints(moved, 90 * quarters, (h, w)), torch.from_numpy(points))
+
+
+@pytest.mark.parametrize("angle", [45, 135, 30, 292.5])
+def test_resampled_turn_maps_points_back(angle: float) -> None:
+    """A resampled turn (not a quarter turn): the canvas holds the whole turned image (sides multiples of 8);
+    a blob's centroid in the turned image maps back to its centroid in the original within 0.05 px, as OpenCV's
+    rotation about the centres predicts; the canvas's corners map back outside the image."""
+    h, w = 48, 80
+    turned_h, turned_w = turned_size((h, w), angle)
+    rad = np.radians(angle)
+    assert turned_h % 8 == 0 and turned_w % 8 == 0
+    assert turned_w >= w * abs(np.cos(rad)) + h * abs(np.sin(rad)) > turned_w - 8
+    ys, xs = np.mgrid[0:h, 0:w]
+    for cy, cx in ((20.3, 31.7), (5.5, 70.25), (40.0, 8.0)):
+        blob = np.exp(-((xs - cx) ** 2 + (ys - cy) ** 2) / (2 * 2.0 ** 2)).astype(np.float32)
+        turned = rotate_image(torch.from_numpy(blob)[None, None], angle)[0, 0].numpy()
+        assert turned.shape == (turned_h, turned_w)
+        ty, tx = np.mgrid[0:turned_h, 0:turned_w]
+        centroid = torch.tensor([[(turned * tx).sum() / turned.sum(), (turned * ty).sum() / turned.sum()]])
+        back = unrotate_keypoints(centroid, angle, (h, w))[0].numpy()
+        assert np.abs(back - [cx, cy]).max() < 0.05, (angle, back, (cx, cy))
+        # OpenCV: the same turn about the two centres (its angle is counter-clockwise as displayed too)
+        m = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), angle, 1.0)
+        m[:, 2] += [(turned_w - w) / 2, (turned_h - h) / 2]
+        assert np.abs(m @ [cx, cy, 1.0] - centroid[0].numpy()).max() < 0.05
+    corners = torch.tensor([[0.0, 0.0], [turned_w - 1.0, 0.0], [0.0, turned_h - 1.0]])
+    assert not inside(unrotate_keypoints(corners, angle, (h, w)), (h, w)).any()
+    assert inside(unrotate_keypoints(torch.tensor([[(turned_w - 1) / 2, (turned_h - 1) / 2]]), angle, (h, w)),
+                  (h, w)).all()
+
+
+def test_resampled_search_drops_keypoints_off_image1(random_t, monkeypatch) -> None:
+    """With a resampled angle in the search, matches on the canvas outside image1 are dropped, together with
+    their keypoints0 and scores."""
+    matcher = with_rotations(random_t, [0, 45])
+    h, w = 48, 64
+    seen = []
+
+    def forward(image0, image1, return_conf_matrix=True):
+        seen.append(tuple(image1.shape[-2:]))
+        th, tw = image1.shape[-2:]
+        k1 = torch.tensor([[tw / 2, th / 2], [0.0, 0.0], [tw - 1.0, th - 1.0]])  # the centre and two corners
+        return {"mkpts0_f": torch.tensor([[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]]), "mkpts1_f": k1,
+                "mconf": torch.tensor([0.9, 0.8, 0.7])}
+
+    monkeypatch.setattr(matcher, "forward", forward)
+    turned = matcher._match_turned(torch.zeros(1, 1, h, w), torch.zeros(1, 1, h, w), 45)
+    assert seen == [turned_size((h, w), 45)] and seen[0] != (h, w)
+    assert turned["keypoints0"].tolist() == [[1.0, 1.0]] and turned["scores"].tolist() == pytest.approx([0.9])
 
 
 def test_select_rotation_ties_and_low_counts_fall_back() -> None:
@@ -159,9 +210,10 @@ def test_upright_pair_keeps_rotation_zero(random_t, monkeypatch) -> None:
     assert off.match_tensors(as_tensor(image), as_tensor(np.rot90(image, 2)))["rotation"] == 0 and oracle.calls == 1
 
 
-def test_load_model_rejects_other_angles() -> None:
-    with pytest.raises(ValueError, match="45 is not a multiple of 90 degrees"):
-        vmatcher_hloc.load_model("T", weights=T_CKPT, device="cpu", rotations=[0, 45])
+def test_load_model_normalises_angles() -> None:
+    with pytest.raises(ValueError, match="not a finite angle"):
+        vmatcher_hloc.load_model("T", weights=T_CKPT, device="cpu", rotations=[0, float("nan")])
+    assert vmatcher_hloc.load_model("T", weights=T_CKPT, device="cpu", rotations=[0, -45]).rotations == (0, 315)
     assert vmatcher_hloc.load_model("T", weights=T_CKPT, device="cpu", rotations=[0, -90]).rotations == (0, 270)
     assert "rotations=[0, 270]" in repr(vmatcher_hloc.load_model("T", weights=T_CKPT, device="cpu",
                                                                  rotations=[-90, 0]))
@@ -194,6 +246,22 @@ def test_shipped_weights_find_the_turn(shipped, photo, quarters: int) -> None:
     err = errors_to_truth(out, quarters, photo.shape)
     assert out["rotation"] == (-90 * quarters) % 360
     assert len(err) > 500 and np.median(err) < 2.0 and np.mean(err < 3.0) > 0.95
+
+
+@pytest.mark.slow
+def test_shipped_weights_find_a_resampled_turn(shipped, photo) -> None:
+    """image1 is the photo turned by 135 deg (OpenCV, into its bounding canvas): the quarter-turn search leaves
+    45 deg, the 45-degree search finds the turn back (225) and its keypoints map onto image0's."""
+    h, w = photo.shape
+    m = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), 135, 1.0)
+    size = int(np.ceil(w * abs(m[0, 0]) + h * abs(m[0, 1])))
+    m[:, 2] += [(size - w) / 2, (size - h) / 2]
+    image1 = cv2.warpAffine(photo, m, (size, size), flags=cv2.INTER_LINEAR)
+    out = with_rotations(shipped, list(range(0, 360, 45))).match(photo, image1)
+    truth = cv2.transform(out["keypoints0"][None].astype(np.float64), m)[0]
+    err = np.linalg.norm(out["keypoints1"] - truth, axis=1)
+    assert out["rotation"] == 225
+    assert len(err) > 300 and np.median(err) < 2.0 and np.mean(err < 3.0) > 0.9
 
 
 @pytest.mark.slow
@@ -251,8 +319,12 @@ def test_fingerprint_follows_rotations(tmp_path) -> None:
     assert fingerprint(legacy, tmp_path) == off == variants["None"] == variants["[0]"]
     assert variants["[0, 90, 180, 270]"] == variants["[270, 180, 90, 0, -90]"] != off
     assert variants["[0, 180]"] not in (off, variants["[0, 90, 180, 270]"])
-    conf["model"]["rotations"] = [30]
-    with pytest.raises(ValueError, match="multiple of 90"):
+    conf["model"]["rotations"] = [0, 45.0, -45]
+    resampled = fingerprint(conf, tmp_path)
+    conf["model"]["rotations"] = [315, 45, 0]
+    assert fingerprint(conf, tmp_path) == resampled not in (off, variants["[0, 90, 180, 270]"])
+    conf["model"]["rotations"] = [float("nan")]
+    with pytest.raises(ValueError, match="not a finite angle"):
         fingerprint(conf, tmp_path)
 
     # staged pairs of a run with the search off are not resumed by a run with it on
@@ -308,8 +380,10 @@ def test_cli_match_pair_rotations(tmp_path, capsys) -> None:
                      "--device", "cpu", "--rotations", "0", "180", "--json", str(out)])
     assert code == 0 and json.loads(out.read_text())["rotation"] in (0, 180)
     capsys.readouterr()
-    code = cli.main(["match-pair", str(image), str(image), "--weights", str(T_CKPT), "--rotations", "45"])
-    assert code == 2 and "45 is not a multiple of 90 degrees" in capsys.readouterr().err
+    code = cli.main(["match-pair", str(image), str(image), "--weights", str(T_CKPT), "--rotations", "0", "nan"])
+    assert code == 2 and "nan is not a finite angle" in capsys.readouterr().err
+    assert cli.build_parser().parse_args(["match-pair", "a", "b", "--rotations", "0", "45", "22.5"]).rotations \
+        == [0, 45, 22.5]
 
 
 def test_cli_eval_rotations_reach_the_matcher(tmp_path) -> None:

@@ -21,7 +21,8 @@ from .model import VMatcher
 from .model.fine import SUBPIXEL_MODES
 from .precision import resolve_precision
 from .registry import DEFAULT_VARIANT, DEFAULT_WEIGHTS, WEIGHT_SOURCES, get_model
-from .rotation import count_inliers, parse_rotations, rotate_image, select_rotation, unrotate_keypoints
+from .rotation import (Angle, count_inliers, inside, is_quarter_turn, parse_rotations, rotate_image,
+                       select_rotation, unrotate_keypoints)
 from .weights import resolve_weights
 
 logger = logging.getLogger(__name__)
@@ -109,7 +110,7 @@ class Matcher:
     """
 
     def __init__(self, net: VMatcher, device: torch.device, precision: str, variant: str, weights: str,
-                 rotations: Sequence[int] | None = None, backbone_cache_mb: float = 0):
+                 rotations: Sequence[float] | None = None, backbone_cache_mb: float = 0):
         self.net, self.device, self.precision, self.variant, self.weights = net, device, precision, variant, weights
         self.rotations = parse_rotations(rotations)
         self.backbone_cache = BackboneCache(backbone_cache_mb) if backbone_cache_mb > 0 else None
@@ -152,15 +153,20 @@ class Matcher:
                                                            for p in turned])
         return {**turned[best], "rotation": self.rotations[best]}
 
-    def _match_turned(self, image0: torch.Tensor, image1: torch.Tensor, angle: int) -> dict[str, torch.Tensor]:
-        """One forward with image1 turned by ``angle``; its keypoints mapped back to the unturned image1."""
+    def _match_turned(self, image0: torch.Tensor, image1: torch.Tensor, angle: Angle) -> dict[str, torch.Tensor]:
+        """One forward with image1 turned by ``angle``; its keypoints mapped back to the unturned image1 (a
+        resampled turn's canvas is larger than image1: matches that map back outside it are dropped)."""
         out = self.forward(image0, rotate_image(image1, angle), return_conf_matrix=False)
         coarse = self.net.config.coarse
+        size = tuple(image1.shape[-2:])
         pred = {"keypoints0": out["mkpts0_f"].float(),
-                "keypoints1": unrotate_keypoints(out["mkpts1_f"].float(), angle, tuple(image1.shape[-2:])),
+                "keypoints1": unrotate_keypoints(out["mkpts1_f"].float(), angle, size),
                 "scores": confidence(out["mconf"], self.opt, coarse.thr)}
         if self.opt:
             pred["logits"] = out["mconf"].float()
+        if not is_quarter_turn(angle):
+            keep = inside(pred["keypoints1"], size)
+            pred = {k: v[keep] for k, v in pred.items()}
         return pred
 
     def match(self, image0: ImageLike, image1: ImageLike, resize_max: int | None = None,
@@ -203,7 +209,7 @@ def _describe(image: ImageLike, default: str) -> str:
 
 def load_model(variant: str | None = None, weights: str | os.PathLike = DEFAULT_WEIGHTS, device: str = "auto",
                precision: str = "auto", opt: bool = False, fuse: bool = True,
-               rotations: Sequence[int] | None = None, backbone_cache_mb: float = 0, **overrides: Any) -> Matcher:
+               rotations: Sequence[float] | None = None, backbone_cache_mb: float = 0, **overrides: Any) -> Matcher:
     """Build a VMatcher variant (``"B"``, ``"T"``, ``"B-Bi"``, ``"T-Bi"``) and load its weights.
 
     ``variant=None``: the variant of the checkpoint when ``weights`` is a path, else ``"B"`` (the paper's).
@@ -211,8 +217,9 @@ def load_model(variant: str | None = None, weights: str | os.PathLike = DEFAULT_
     ``weights``: ``"official"`` (default: the paper's checkpoint, downloaded once and cached),
     ``"shipped"`` (the file inside the package; works offline), a checkpoint path (official Lightning format
     or a bare state_dict), or ``"random"`` (random initialisation, for timing). ``opt`` selects Opt
-    matching. ``rotations`` (e.g. ``[0, 90, 180, 270]``, multiples of 90; default off) turns on test-time
-    rotation search: each pair costs one forward per angle (:meth:`Matcher.match_tensors`).
+    matching. ``rotations`` (e.g. ``[0, 90, 180, 270]``, exact quarter turns, or ``range(0, 360, 45)``;
+    default off) turns on test-time rotation search: each pair costs one forward per angle, a resampled angle
+    on a larger canvas (:meth:`Matcher.match_tensors`, :mod:`vmatcher_hloc.rotation`).
     ``backbone_cache_mb`` (default 0: off) keeps the backbone outputs of the most recent images up to that
     many MB (~90 MB per 1024x768 image), for matching many pairs that share images; results do not change.
     ``overrides`` set config fields by name, e.g. ``thr=0.0, border_rm=0``. Weights written by

@@ -57,10 +57,16 @@ def add_resize_arguments(parser: argparse.ArgumentParser) -> None:
                         help="resize the long side to exactly --resize-max, enlarging too (more precise, slower)")
 
 
+def _angle(text: str) -> int | float:
+    value = float(text)
+    return int(value) if value.is_integer() else value
+
+
 def add_rotations_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--rotations", type=int, nargs="+", default=None, metavar="DEG",
-                        help="rotation search: also match the second image turned by these angles (multiples of "
-                             "90, e.g. 0 90 180 270) and keep the best turn; one forward per angle (default off)")
+    parser.add_argument("--rotations", type=_angle, nargs="+", default=None, metavar="DEG",
+                        help="rotation search: also match the second image turned by these angles (e.g. 0 90 180 "
+                             "270, exact; 0 45 ... 315 for any rotation, resampled) and keep the best turn; one "
+                             "forward per angle (default off)")
 
 
 def add_ray_arguments(parser: argparse.ArgumentParser) -> None:

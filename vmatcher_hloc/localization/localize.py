@@ -227,7 +227,7 @@ def localize_images(model: str | Path, images: str | Path, queries: str | Path, 
                     variant: str | None = None, weights: str | None = None, resize_max: int | None = None,
                     estimator: str = "pycolmap", ransac_thresh: float = 12.0,
                     covisibility_clustering: bool = False, features: str | Path | None = None, seed: int = 0,
-                    rotations: Sequence[int] | None = None, overwrite: bool = False) -> dict[str, Any]:
+                    rotations: Sequence[float] | None = None, overwrite: bool = False) -> dict[str, Any]:
     """Localize the photos ``queries`` (a folder, or a query list with intrinsics) in the map ``model``
     (``<map outputs>/sfm``; its images under ``images``); returns the summary (also ``outputs/summary.json``).
 

@@ -40,8 +40,8 @@ DEFAULT_MODEL_CONF: dict[str, Any] = {
     "precision": "auto",            # "auto" | "fp32" | "bf16" | "fp16" (vmatcher_hloc.precision)
     "device": "auto",               # "auto" | "cpu" | "cuda" | ...
     "rotations": None,              # rotation search, e.g. [0, 90, 180, 270]: image1 also matched turned by each
-                                    # angle (multiples of 90), the turn with most RANSAC inliers kept; costs one
-                                    # forward per angle. None: off
+                                    # angle (quarter turns exact, others resampled), the turn with most RANSAC
+                                    # inliers kept; costs one forward per angle. None: off
     "backbone_cache_mb": 1024,      # keep recent images' backbone outputs (CPU; ~90 MB per 1024 px image):
                                     # each image is in many pairs. Same results; 0: off
 }

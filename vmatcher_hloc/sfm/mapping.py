@@ -107,7 +107,7 @@ def map_images(image_dir: str | Path, outputs: str | Path, pairs: str | Path | N
                camera_params: str | None = None, max_kps: int | None = 8192, resize_max: int | None = None,
                descriptors: str | Path | None = None, viz: bool = False,
                mapper_options: dict[str, Any] | None = None, mapper_trials: int = DEFAULT_MAPPER_TRIALS,
-               rotations: Sequence[int] | None = None, repair_cameras: bool = True,
+               rotations: Sequence[float] | None = None, repair_cameras: bool = True,
                executor: Executor | str | None = None) -> dict[str, Any]:
     """Map the images below ``image_dir``; returns the summary (also written to ``outputs/sfm/summary.json``).
 
