@@ -282,3 +282,37 @@ def test_config_numbers_yaml_reads_as_strings_are_coerced_and_bad_ones_named() -
     for bad, key in (("optim.lr=fast", "optim.lr"), ("optim.total_steps=2.5", "optim.total_steps")):
         with pytest.raises(TrainConfigError, match=key):
             load_config(None, [bad])
+
+
+def test_average_weights_is_the_mean_and_refuses_mixed_files(tmp_path):
+    from vmatcher_hloc import cli
+    from vmatcher_hloc.checkpoint import read_checkpoint, save_state_dict
+    from vmatcher_hloc.errors import CheckpointError
+    from vmatcher_hloc.train import average_weights
+
+    nets = [_tiny_net() for _ in range(2)]
+    with torch.no_grad():
+        for k, net in enumerate(nets):
+            for p in net.parameters():
+                p.copy_(torch.randn(p.shape, generator=torch.Generator().manual_seed(k + p.numel())))
+    files = [save_state_dict(net, tmp_path / f"w{k}.pt", meta={"subpixel": "softargmax", "global_step": 10 * k},
+                             dtype=torch.float32) for k, net in enumerate(nets)]
+    assert cli.main(["train", "average", str(files[0]), str(files[1]), str(tmp_path / "avg.pt"),
+                     "--dtype", "float32"]) == 0
+    avg = read_checkpoint(tmp_path / "avg.pt")
+    a, b = (read_checkpoint(f).state for f in files)
+    assert avg.meta["subpixel"] == "softargmax" and avg.meta["averaged"] == [str(f) for f in files]
+    for key, value in avg.state.items():
+        if value.is_floating_point():
+            torch.testing.assert_close(value, (a[key].double() + b[key].double()).div(2).float(), rtol=0, atol=1e-7)
+    assert any(not torch.equal(avg.state[key], a[key]) for key in a if a[key].is_floating_point())
+    other = save_state_dict(nets[1], tmp_path / "ref.pt", meta={"subpixel": "reference"})
+    with pytest.raises(CheckpointError, match="different sub-pixel modes"):
+        average_weights([files[0], other], tmp_path / "bad.pt")
+    from vmatcher_hloc.model import VMatcher
+
+    one_layer = save_state_dict(VMatcher(get_config("vmatcher-t", num_layers=1)), tmp_path / "one.pt",
+                                meta={"subpixel": "softargmax"})
+    with pytest.raises(CheckpointError, match="keys differ"):
+        average_weights([files[0], one_layer], tmp_path / "bad.pt")
+    assert cli.main(["train", "average", str(files[0]), str(tmp_path / "x.pt")]) == 2

@@ -268,12 +268,17 @@ def cmd_pairs(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .train import export_weights
+    from .train import average_weights, export_weights
 
-    if args.action == "export":
-        if len(args.paths) != 2:
+    if args.action in ("export", "average"):
+        if args.action == "export" and len(args.paths) != 2:
             raise ValueError("usage: vmatcher-hloc train export CKPT OUT")
-        out = export_weights(args.paths[0], args.paths[1], args.dtype)
+        if args.action == "average" and len(args.paths) < 3:
+            raise ValueError("usage: vmatcher-hloc train average A.pt B.pt [...] OUT.pt")
+        if args.action == "export":
+            out = export_weights(args.paths[0], args.paths[1], args.dtype)
+        else:
+            out = average_weights(args.paths[:-1], args.paths[-1], args.dtype)
         print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
         return 0
     if args.paths:
@@ -589,10 +594,11 @@ def _add_train_parser(subparsers: Any) -> None:
                               description="Train VMatcher from a YAML config (resumable), or export a "
                                           "training checkpoint as shippable fp16 weights:\n"
                                           "  vmatcher-hloc train --config CONFIG [--data PHOTOS] [--resume CKPT]\n"
-                                          "  vmatcher-hloc train export CKPT OUT.pt",
+                                          "  vmatcher-hloc train export CKPT OUT.pt\n"
+                                          "  vmatcher-hloc train average A.pt B.pt [...] OUT.pt",
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("action", nargs="?", choices=["run", "export"], default="run")
-    p.add_argument("paths", nargs="*", help="export: CKPT OUT")
+    p.add_argument("action", nargs="?", choices=["run", "export", "average"], default="run")
+    p.add_argument("paths", nargs="*", help="export: CKPT OUT; average: the weights files, then OUT")
     p.add_argument("--config", help="training YAML config (configs/train_*.yaml)")
     p.add_argument("--data", action="append", default=[], metavar="DIR",
                    help="photo folder for the homography pairs, in place of the folders in the config's "

@@ -5,6 +5,7 @@ CLI::
     vmatcher-hloc train --config configs/train_homography_t.yaml [--data PHOTOS] [--run-dir DIR]
         [--resume CKPT] [--set optim.lr=2e-4]
     vmatcher-hloc train export CKPT OUT.pt      # fp16 state_dict, official keys, with a meta record
+    vmatcher-hloc train average A.pt B.pt [...] OUT.pt   # uniform average of weights files of one variant
 """
 
 from __future__ import annotations
@@ -39,3 +40,41 @@ def export_weights(ckpt_path: str | Path, out_path: str | Path, dtype: str = "fl
             "subpixel": (cfg.get("model_overrides") or {}).get("subpixel", "reference")}
     meta = json.loads(json.dumps(meta, default=str))
     return save_state_dict(ckpt["state_dict"], out_path, meta=meta, dtype=getattr(torch, dtype))
+
+
+def average_weights(paths: list[str | Path], out_path: str | Path, dtype: str = "float16") -> Path:
+    """The uniform average of weights files (``train export`` outputs, official files) of one variant and one
+    sub-pixel mode, in float64 before rounding to ``dtype``; ``meta`` names the sources and keeps the first
+    file's training record. BN running statistics are averaged like every other tensor."""
+    import torch
+
+    from ..checkpoint import read_checkpoint, save_state_dict
+    from ..errors import CheckpointError
+
+    if len(paths) < 2:
+        raise CheckpointError("average needs at least two weights files")
+    checkpoints = [read_checkpoint(path) for path in paths]
+    first = checkpoints[0]
+    modes = {str(c.meta.get("subpixel", "reference")) for c in checkpoints}
+    if len(modes) > 1:
+        raise CheckpointError(f"cannot average weights trained for different sub-pixel modes {sorted(modes)}: "
+                              + ", ".join(f"{c.path} ({c.meta.get('subpixel', 'reference')})" for c in checkpoints))
+    for c in checkpoints[1:]:
+        if set(c.state) != set(first.state):
+            missing = sorted(set(first.state) ^ set(c.state))[:5]
+            raise CheckpointError(f"{c.path}: keys differ from {first.path} (e.g. {missing}); not the same variant")
+        for key, value in c.state.items():
+            if value.shape != first.state[key].shape:
+                raise CheckpointError(f"{c.path}: {key} has shape {tuple(value.shape)}, "
+                                      f"{first.path} {tuple(first.state[key].shape)}")
+    state = {}
+    for key, value in first.state.items():
+        if value.is_floating_point():
+            state[key] = sum(c.state[key].double() for c in checkpoints) / len(checkpoints)
+        else:
+            state[key] = value  # integer buffers (BN's num_batches_tracked): the first file's
+    meta = {k: v for k, v in first.meta.items() if k not in ("format", "variant")}
+    meta.update(source="vmatcher-hloc average", averaged=[str(path) for path in paths],
+                subpixel=modes.pop())
+    return save_state_dict(state, out_path, meta=meta, dtype=getattr(torch, dtype))
+
