@@ -270,14 +270,14 @@ def cmd_pairs(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from .train import average_weights, export_weights
 
-    if args.action in ("export", "average"):
-        if args.action == "export" and len(args.paths) != 2:
-            raise ValueError("usage: vmatcher-hloc train export CKPT OUT")
-        if args.action == "average" and len(args.paths) < 3:
-            raise ValueError("usage: vmatcher-hloc train average A.pt B.pt [...] OUT.pt")
+    if args.action != "run":
         if args.action == "export":
+            if len(args.paths) != 2:
+                raise ValueError("usage: vmatcher-hloc train export CKPT OUT")
             out = export_weights(args.paths[0], args.paths[1], args.dtype)
         else:
+            if len(args.paths) < 3:
+                raise ValueError("usage: vmatcher-hloc train average A.pt B.pt [...] OUT.pt")
             out = average_weights(args.paths[:-1], args.paths[-1], args.dtype)
         print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
         return 0

@@ -4,7 +4,7 @@ the most RANSAC inliers is kept, with image 1's keypoints mapped back to its own
 VMatcher is trained on near-upright pairs (rotations up to about 35 degrees per view). A quarter turn is exact
 on a pixel grid (``torch.rot90``: no resampling, and sides that are multiples of 8 stay so), so
 ``[0, 90, 180, 270]`` costs four forwards and leaves residual rotations of up to 45 degrees. Other angles
-(``[0, 45, ..., 315]``: residuals up to 22.5 degrees, at twice the cost) are resampled bilinearly into the
+(``[0, 45, ..., 315]``: residuals up to 22.5 degrees, at 2.5-3x the cost) are resampled bilinearly into the
 turned image's bounding canvas (its sides rounded up to multiples of 8, zeros outside), and keypoints that map
 back outside image 1 are dropped. Angles are counter-clockwise as displayed (x right, y down), like
 ``np.rot90``. Keypoints use hloc's convention (integer coordinates at pixel centres), under which a quarter turn
@@ -56,6 +56,7 @@ def parse_rotations(rotations: Iterable[float] | None) -> tuple[Angle, ...]:
 
 
 def is_quarter_turn(angle: Angle) -> bool:
+    """Whether ``angle`` is a multiple of 90 degrees (an exact ``rot90``)."""
     return float(angle) % 90 == 0
 
 
