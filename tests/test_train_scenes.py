@@ -6,6 +6,7 @@ import pytest
 import torch
 from torch.utils.data import default_collate
 
+from vmatcher_hloc.errors import ImageError
 from vmatcher_hloc.synthetic import make_scene
 from vmatcher_hloc.train.datasets import MegaDepthDataset, rotate_view1
 from vmatcher_hloc.train.scenes import (Frame, covisibility, interpolate_sparse, resize_frame, sfm_frames,
@@ -180,3 +181,30 @@ def test_sfm_frames_put_the_true_depth_at_the_model_points(tmp_path):
         j_expected = np.round(((uv1 - 0.75) / 1.5) / 8)
         assert ok.mean() > 0.95
         assert (np.abs(j_expected - cell_points(spv["spv_j_ids"], w).numpy()[ok] / 8).max(1) == 0).mean() > 0.95
+
+
+def test_sfm_frames_add_the_points_of_a_model_at_the_same_poses(tmp_path):
+    """A second model at the same poses (--densify's triangulation) adds its points to the known depth, with the
+    true depth; one with another pose is refused, naming the image."""
+    import pycolmap
+
+    scene = make_scene(num_views=3, image_size=(192, 144), arc_deg=30, seed=5, supersample=1)
+    sparse = scene.write(tmp_path / "sparse", num_points=150)
+    dense = scene.write(tmp_path / "dense", num_points=3000)
+    kwargs = dict(max_side=128, splat_radius=0, max_edge=0)
+    alone = list(sfm_frames(sparse.gt_model, sparse.images, **kwargs))
+    both = list(sfm_frames(sparse.gt_model, sparse.images, extra_models=[dense.gt_model], **kwargs))
+    for i, (a, b) in enumerate(zip(alone, both)):
+        assert (b.depth > 0).sum() > 5 * (a.depth > 0).sum()
+        ys, xs = np.nonzero(b.depth > 0)
+        true = scene.depth_at(i, np.stack([xs, ys], 1) * 1.5 + 0.75)
+        rel = np.abs(b.depth[ys, xs] - true) / true  # the point's depth at its nearest pixel's centre
+        assert np.median(rel) < 5e-3 and np.mean(rel < 0.02) > 0.95
+    moved = pycolmap.Reconstruction(str(dense.gt_model))
+    image = next(iter(moved.images.values()))
+    pose = image.cam_from_world()
+    image.frame.rig_from_world = pycolmap.Rigid3d(pose.rotation, pose.translation + 0.01)
+    (tmp_path / "moved").mkdir()
+    moved.write(str(tmp_path / "moved"))
+    with pytest.raises(ImageError, match=image.name):
+        next(sfm_frames(sparse.gt_model, sparse.images, extra_models=[tmp_path / "moved"], **kwargs))

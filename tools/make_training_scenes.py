@@ -9,7 +9,10 @@ Writes OUT/<scene>/{images,depths}/ and OUT/index/<scene>.npz (see ``vmatcher_hl
 the pairs per overlap bin of each scene. Sparse-depth folders (LiDAR) are splatted; 7-Scenes depth is
 registered to its colour camera. ``--sfm NAME=GLOB`` runs SIFT extraction, exhaustive matching and incremental
 mapping on the matched photos (pycolmap's default camera mode), undistorts the largest model to
-pinhole cameras and supervises at its 3-D points (``vmatcher_hloc.train.scenes.sfm_frames``).
+pinhole cameras and supervises at its 3-D points (``vmatcher_hloc.train.scenes.sfm_frames``). ``--densify
+WEIGHTS`` adds the points that VMatcher-T's dense matches (exhaustive pairs, ``vmatcher_mapping`` conf) give when
+triangulated at the SIFT poses (``vmatcher_hloc.sfm.triangulation``, epipolar check from the known poses): more
+of each image gets ground truth, and only where the SIFT poses confirm the match.
 """
 
 from __future__ import annotations
@@ -57,6 +60,27 @@ def sift_sfm(pattern: str, work: Path) -> Path | None:
     return undistorted
 
 
+def densify(undistorted: Path, work: Path, weights: str, resize_max: int) -> Path:
+    """The network's matches of ``undistorted``'s images triangulated at its poses, into ``work/sfm``."""
+    from vmatcher_hloc.matching import get_conf, main as match_dense
+    from vmatcher_hloc.pairs import pairs_from_exhaustive
+    from vmatcher_hloc.sfm import triangulation
+
+    model_dir = work / "sfm"
+    if (model_dir / "points3D.bin").exists():
+        return model_dir
+    work.mkdir(parents=True, exist_ok=True)
+    pairs = work / "pairs-exhaustive.txt"
+    pairs_from_exhaustive(pairs, image_dir=undistorted / "images")
+    conf = get_conf("vmatcher_mapping")
+    conf["model"].update(variant="T", weights=weights)
+    conf["preprocessing"]["resize_max"] = resize_max
+    features, matches = match_dense(conf, pairs, undistorted / "images", work)
+    rec = triangulation.main(model_dir, undistorted / "sparse", undistorted / "images", pairs, features, matches)
+    logging.info("%s: %d points triangulated from the network's matches", work, rec.num_points3D())
+    return model_dir
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True)
@@ -67,6 +91,9 @@ def main() -> None:
     parser.add_argument("--sfm-splat", type=int, default=3, help="splat radius of SfM points, output pixels")
     parser.add_argument("--sfm-max-edge", type=float, default=24.0,
                         help="interpolate SfM depth over triangles with edges up to this (output pixels; 0: off)")
+    parser.add_argument("--densify", metavar="WEIGHTS",
+                        help="also triangulate VMatcher-T's matches at the SIFT poses (weights: shipped or a path)")
+    parser.add_argument("--densify-resize", type=int, default=1024, help="long side for --densify's matching")
     parser.add_argument("--synthetic", type=int, default=0, help="number of synthetic scenes")
     parser.add_argument("--views", type=int, default=10, help="views per synthetic scene")
     parser.add_argument("--max-side", type=int, default=640)
@@ -91,8 +118,10 @@ def main() -> None:
         undistorted = sift_sfm(pattern, args.out / "sfm_work" / name)
         if undistorted is None:
             continue
+        extra = ([densify(undistorted, args.out / "sfm_work" / name / "densified", args.densify,
+                          args.densify_resize)] if args.densify else [])
         frames = sfm_frames(undistorted / "sparse", undistorted / "images", args.max_side, args.sfm_splat,
-                            args.sfm_max_edge)
+                            args.sfm_max_edge, extra_models=extra)
         written.append(write_scene(frames, args.out, f"sfm_{name}", min_overlap=0.05, max_overlap=1.0,
                                    max_pairs=args.max_pairs, seed=args.seed, sparse=True))
     rng = np.random.default_rng(args.seed)

@@ -189,7 +189,8 @@ def synthetic_frames(scene) -> Iterator[Frame]:
 
 
 def sfm_frames(model_dir: str | Path, image_dir: str | Path, max_side: int = 640, splat_radius: int = 3,
-               max_edge: float = 0.0, max_error: float = 1.0, min_track_length: int = 2) -> Iterator[Frame]:
+               max_edge: float = 0.0, max_error: float = 1.0, min_track_length: int = 2,
+               extra_models: Sequence[str | Path] = ()) -> Iterator[Frame]:
     """Frames of an undistorted COLMAP model (pinhole cameras, as ``pycolmap.undistort_images`` writes).
 
     Each image's depth is its camera's depth of the 3-D points it observes, placed at their projections in
@@ -197,10 +198,15 @@ def sfm_frames(model_dir: str | Path, image_dir: str | Path, max_side: int = 640
     also interpolated over the small triangles between them (:func:`interpolate_sparse`). Points with a mean
     reprojection error above ``max_error`` px or fewer than ``min_track_length`` observations are left out.
     Elsewhere the depth is unknown (0), so supervision lands only near points seen in both images.
+    ``extra_models`` add their 3-D points (same filters) to the images of the same name: models triangulated
+    at this model's poses, e.g. from another matcher's matches (``tools/make_training_scenes.py --densify``).
     """
     import pycolmap
 
     model = pycolmap.Reconstruction(str(model_dir))
+    extras = [pycolmap.Reconstruction(str(m)) for m in extra_models]
+    for extra, path in zip(extras, extra_models):
+        _check_same_poses(model, extra, path)
     image_dir = Path(image_dir)
     for image_id in sorted(model.images):
         im = model.images[image_id]
@@ -225,9 +231,8 @@ def sfm_frames(model_dir: str | Path, image_dir: str | Path, max_side: int = 640
         K[1, 2] = K[1, 2] * sy - 0.5
         T = np.eye(4)
         T[:3] = im.cam_from_world().matrix()
-        xyz = np.array([model.points3D[p.point3D_id].xyz for p in im.points2D
-                        if p.has_point3D() and model.points3D[p.point3D_id].error <= max_error
-                        and model.points3D[p.point3D_id].track.length() >= min_track_length]).reshape(-1, 3)
+        xyz = np.concatenate([_observed_points(m, m.find_image_with_name(im.name), max_error, min_track_length)
+                              for m in [model, *extras]])
         cam_pts = xyz @ T[:3, :3].T + T[:3, 3]
         z = cam_pts[:, 2]
         uv = cam_pts @ K.T
@@ -243,6 +248,25 @@ def sfm_frames(model_dir: str | Path, image_dir: str | Path, max_side: int = 640
             filled = interpolate_sparse(xy[ok], z[ok], depth.shape, max_edge)
             depth = np.where(filled > 0, filled, depth)
         yield Frame(Path(im.name).stem.replace("/", "_"), image, depth, K, T)
+
+
+def _observed_points(model, image, max_error: float, min_track_length: int) -> np.ndarray:
+    """(N, 3) the 3-D points ``image`` observes in ``model`` that pass the error and track filters."""
+    if image is None:
+        return np.zeros((0, 3))
+    points = [model.points3D[p.point3D_id] for p in image.points2D if p.has_point3D()]
+    return np.array([p.xyz for p in points if p.error <= max_error and p.track.length() >= min_track_length]
+                    ).reshape(-1, 3)
+
+
+def _check_same_poses(model, extra, path: str | Path, tol: float = 1e-6) -> None:
+    """Raise unless every image of ``extra`` is in ``model`` with the same pose (extra points need them)."""
+    for image in extra.images.values():
+        ref = model.find_image_with_name(image.name)
+        if ref is None:
+            raise ImageError(f"{path}: image {image.name} is not in the reference model")
+        if not np.allclose(ref.cam_from_world().matrix(), image.cam_from_world().matrix(), atol=tol):
+            raise ImageError(f"{path}: image {image.name} has another pose than in the reference model")
 
 
 def covisibility(a: Frame, b: Frame, step: int = 8, rel_tol: float = 0.1, sparse: bool = False) -> float:
