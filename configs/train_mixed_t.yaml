@@ -9,7 +9,7 @@
 #       --resume vmatcher_hloc/weights/vmatcher-t_homography.pt
 # and continue with --resume runs/train_mixed_t/last.ckpt. (7-Scenes is left out: its non-commercial terms
 # would pass to the weights.) Tried from the shipped weights, this lowers wide-baseline pose accuracy: see
-# "What was tried" in docs/MODEL_CARD.md.
+# docs/TRAINING_EXPERIMENTS.md.
 model: vmatcher-t
 model_overrides: {subpixel: softargmax}  # the shipped file's sub-pixel mode
 run_dir: runs/train_mixed_t
