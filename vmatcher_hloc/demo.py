@@ -59,7 +59,13 @@ DEMO_SCENE = dict(num_views=6, image_size=(480, 360), seed=0)
 
 def map_synthetic_scene(outputs: Path, variant: str, weights: str, precision: str = "auto",
                         device: str = "auto") -> dict[str, Any]:
-    """Render the demo scene, map it with ``vmatcher-hloc map``'s pipeline and compare with the ground truth."""
+    """Render the demo scene, map it with ``vmatcher-hloc map``'s pipeline and compare with the ground truth.
+
+    The map is made afresh on every run (``outputs/map`` is cleared), so the printed times are those of a
+    whole run and other weights never meet the matches of a previous one.
+    """
+    import shutil
+
     import pycolmap
 
     from .matching import get_conf
@@ -71,6 +77,7 @@ def map_synthetic_scene(outputs: Path, variant: str, weights: str, precision: st
     files = scene.write(Path(outputs) / "scene")
     conf = get_conf("vmatcher_mapping")
     conf["model"].update(variant=variant, weights=weights, precision=precision, device=device)
+    shutil.rmtree(Path(outputs) / "map", ignore_errors=True)
     summary = map_images(files.images, Path(outputs) / "map", pairs="exhaustive", conf=conf, viz=True)
     if summary["model"] is not None:
         summary["gt"] = align_and_compare(pycolmap.Reconstruction(summary["model"]),

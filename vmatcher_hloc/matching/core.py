@@ -41,10 +41,16 @@ logger = logging.getLogger("vmatcher_hloc.matching")
 FLUSH_PAIRS = 64
 FLUSH_SECONDS = 30.0
 MAX_LISTED_MISSING = 200
+#: root attribute of a matches file: the dense settings its pairs were matched with (JSON, see dense_settings)
+SETTINGS_ATTR = "vmatcher_dense_settings"
 
 
 class PairsError(VMatcherError):
     """Pairs that cannot be stored in hloc's layout (bad names, colliding pair keys)."""
+
+
+class StaleMatchesError(VMatcherError):
+    """A matches file holds pairs matched with other dense settings (weights, variant, resolution, ...)."""
 
 
 def check_pairs(pairs: Sequence[tuple[str, str]]) -> None:
@@ -75,19 +81,51 @@ def check_images(image_dir: Path, names: Sequence[str], report: Path) -> None:
                      f"{', '.join(shown)}{extra}")
 
 
-def fingerprint(conf: dict, image_dir: Path) -> str:
-    """What the raw dense matches depend on: model, preprocessing and the image folder.
+def _settings(conf: dict) -> dict:
+    """The conf keys the dense matches depend on: model and preprocessing.
 
     ``rotations`` enters in its normalised form and only when a search is on, so equivalent lists agree and
-    staging written before the key existed still resumes; ``backbone_cache_mb`` changes speed, not matches.
+    files written before the key existed still resume; ``backbone_cache_mb`` changes speed, not matches.
     """
     model = {k: v for k, v in conf["model"].items() if k not in ("rotations", "backbone_cache_mb")}
     rotations = parse_rotations(conf["model"].get("rotations"))
     if rotations != (0,):
         model["rotations"] = list(rotations)
-    blob = json.dumps({"model": model, "preprocessing": conf.get("preprocessing", {}),
-                       "image_dir": str(Path(image_dir).resolve())}, sort_keys=True, default=str)
+    return {"model": model, "preprocessing": conf.get("preprocessing", {})}
+
+
+def dense_settings(conf: dict) -> str:
+    """The settings a matches file records (``SETTINGS_ATTR``), as sorted JSON."""
+    return json.dumps(_settings(conf), sort_keys=True, default=str)
+
+
+def fingerprint(conf: dict, image_dir: Path) -> str:
+    """What the raw staged matches depend on: the dense settings and the image folder."""
+    blob = json.dumps({**_settings(conf), "image_dir": str(Path(image_dir).resolve())}, sort_keys=True,
+                      default=str)
     return hashlib.sha1(blob.encode()).hexdigest()
+
+
+def _stored_settings(match_path: Path) -> str | None:
+    """The settings recorded in an existing matches file (None: no file, or one written by hloc / older code)."""
+    if not match_path.exists():
+        return None
+    with open_h5(match_path) as fd:
+        value = fd.attrs.get(SETTINGS_ATTR)
+    return value.decode() if isinstance(value, bytes) else value
+
+
+def _check_settings(match_path: Path, stored: str | None, current: str) -> None:
+    """Refuse to add to (or reuse) a matches file made with other dense settings: its pairs would be stale."""
+    if stored is None or stored == current:
+        return
+    old, new = json.loads(stored), json.loads(current)
+    diff = [f"{section}.{k}: {old.get(section, {}).get(k)!r} -> {new[section].get(k)!r}"
+            for section in new for k in sorted(set(old.get(section, {})) | set(new[section]))
+            if old.get(section, {}).get(k) != new[section].get(k)]
+    raise StaleMatchesError(f"{match_path} holds matches made with other settings ({'; '.join(diff)}); "
+                            "delete it or choose another output folder to match again (match_dense: "
+                            "overwrite=True; `vmatcher-hloc match`: --overwrite)")
 
 
 def _done_pairs(match_path: Path, pairs: Sequence[tuple[str, str]]) -> set:
@@ -148,6 +186,9 @@ def match_and_assign(conf: dict, pairs_path: Path, image_dir: Path, match_path: 
     match_path.parent.mkdir(parents=True, exist_ok=True)
     feature_path_q.parent.mkdir(parents=True, exist_ok=True)
 
+    settings, stored_settings = dense_settings(conf), _stored_settings(match_path)
+    if not overwrite:
+        _check_settings(match_path, stored_settings, settings)
     staging = Staging(match_path, fingerprint(conf, image_dir), FLUSH_PAIRS, FLUSH_SECONDS).open()
     try:
         all_pairs = unique_pairs(parse_pairs(pairs_path))
@@ -220,8 +261,11 @@ def match_and_assign(conf: dict, pairs_path: Path, image_dir: Path, match_path: 
             final = {**fixed, **{n: k for n, (k, _) in features.items()}}
             empty = np.zeros((0, 2), np.float32)
             trees = merge.LRU(lambda n: merge.FixedKeypoints(final.get(n, empty)))
+        new_file = not match_path.exists()
         tmp = start_copy(match_path)
         with h5py.File(str(tmp), "a") as fd:
+            if new_file or overwrite or stored_settings == settings:  # never vouch for pairs of unknown origin
+                fd.attrs[SETTINGS_ATTR] = settings
             for name0, name1 in tqdm(pairs, disable=not progress, desc="writing matches"):
                 key = keys[(name0, name1)]
                 kpts0, kpts1, scores = staging.read(key)
